@@ -1,0 +1,148 @@
+"""The ``fgnav`` command line: ``fgnav simulate``, ``fgnav run`` (see ``fgnav --help``).
+
+Configuration errors (unknown key, wrong type, impossible value, unreadable dataset) print one
+line naming the key and the reason and exit with status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from fgnav.dataset import DatasetError
+from fgnav.scenario import ScenarioError, load_scenario
+
+EXIT_CONFIG = 2
+
+
+def _scenario_args(p: argparse.ArgumentParser, *, optional: bool) -> None:
+    p.add_argument(
+        "scenario",
+        nargs="?" if optional else None,
+        default=None,
+        help="scenario TOML file or shipped name (thesis_8sats, thesis_6sats, thesis_3sats,"
+        " thesis_1sat, quick)" + ("; default thesis_8sats" if optional else ""),
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario key (TOML value syntax), e.g. --set gnss.host_visible=3;"
+        " repeatable",
+    )
+    p.add_argument("--seed", type=int, default=None, help="random seed (overrides the scenario)")
+    p.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="duration [s] (overrides)"
+    )
+
+
+def _load(args):
+    return load_scenario(args.scenario, args.overrides, seed=args.seed, duration_s=args.duration)
+
+
+def _stderr_progress(enabled: bool):
+    t0 = time.perf_counter()
+
+    def say(msg: str) -> None:
+        if enabled:
+            print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    return say
+
+
+def cmd_simulate(args) -> int:
+    from fgnav.dataset import save_dataset
+    from fgnav.sim import simulate
+
+    scenario = _load(args)
+    say = _stderr_progress(not args.quiet and sys.stderr.isatty())
+    ds = simulate(scenario, progress=say)
+    path = save_dataset(ds, args.output)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    print(describe_dataset(ds))
+    return 0
+
+
+def describe_dataset(ds) -> str:
+    """A short human-readable summary of a dataset."""
+    import numpy as np
+
+    s = ds.scenario
+    vis = np.isfinite(ds.gnss_pr).sum(-1)
+    n_nlos = ds.uwb_nlos.sum(0)
+    lines = [
+        f"scenario {s.name!r} seed {s.seed}: {ds.n_uavs} UAVs (1 host + {ds.n_wingmen} wingmen),"
+        f" {ds.t_imu[-1]:.0f} s",
+        f"  IMU   {ds.t_imu.size} samples per UAV at {1 / ds.dt_imu:.0f} Hz",
+        f"  GNSS  {ds.t_gnss.size} epochs, constellation {ds.gnss_sat_ecef.shape[1]} satellites;"
+        f" visible host {vis[0].min()}-{vis[0].max()},"
+        f" wingmen {vis[1:].min() if ds.n_wingmen else 0}-{vis[1:].max() if ds.n_wingmen else 0}",
+        f"  UWB   {ds.t_uwb.size} epochs x {ds.n_wingmen} links;"
+        f" NLOS {100 * ds.uwb_nlos.mean():.1f} % of samples,"
+        f" at most {n_nlos.max()} links at once",
+        f"  range host-wingman {ds.truth_range.min():.0f}-{ds.truth_range.max():.0f} m,"
+        f" host height {ds.truth_lla[0, :, 2].min():.0f}-{ds.truth_lla[0, :, 2].max():.0f} m,"
+        f" host speed {np.linalg.norm(ds.truth_vel_enu[0], axis=-1).min():.0f}-"
+        f"{np.linalg.norm(ds.truth_vel_enu[0], axis=-1).max():.0f} m/s",
+    ]
+    return "\n".join(lines)
+
+
+def cmd_run(args) -> int:
+    from fgnav.experiment import main_run
+
+    return main_run(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fgnav",
+        description="Cooperative navigation of UAV swarms in NLOS environments: simulate, run the"
+        " thesis EKF and GTSAM factor-graph pipelines, compare.",
+    )
+    from fgnav import __version__
+
+    p.add_argument("--version", action="version", version=f"fgnav {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    ps = sub.add_parser("simulate", help="simulate a scenario and write a dataset (.npz)")
+    _scenario_args(ps, optional=False)
+    ps.add_argument("-o", "--output", required=True, type=Path, help="output .npz file")
+    ps.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
+    ps.set_defaults(func=cmd_simulate)
+
+    pr = sub.add_parser("run", help="run the estimation pipelines on a scenario and report")
+    _scenario_args(pr, optional=True)
+    pr.add_argument(
+        "--dataset", type=Path, default=None, help="use this .npz instead of simulating"
+    )
+    pr.add_argument(
+        "--pipelines",
+        default=None,
+        help="comma-separated pipeline names (estimator:nlos), 'all', or 'list' to show them",
+    )
+    pr.add_argument("--out", type=Path, default=None, help="run folder (default results/...)")
+    pr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    pr.set_defaults(func=cmd_run)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ScenarioError, DatasetError) as exc:
+        print(f"fgnav: error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except KeyboardInterrupt:
+        print("fgnav: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
