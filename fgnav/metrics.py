@@ -1,0 +1,179 @@
+"""Accuracy and consistency metrics: RMSE per axis (ECEF x/y/z and local E/N/U), 3D RMSE,
+improvement factors, position NEES, and NLOS detection scores.
+
+All position metrics are evaluated on the GNSS epoch grid (1 Hz by default) after a warm-up
+(default the first 60 s), the same samples for every pipeline, so tables compare like with like.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from fgnav import geodesy
+from fgnav.dataset import Dataset
+from fgnav.solution import Solution
+
+__all__ = [
+    "DEFAULT_WARMUP_S",
+    "PositionMetrics",
+    "position_metrics",
+    "improvement_factors",
+    "DetectionScores",
+    "detection_scores",
+    "evaluation_times",
+]
+
+DEFAULT_WARMUP_S = 60.0
+"""Seconds excluded at the start of every run (filter convergence)."""
+
+NEES_BOUNDS_95_3DOF = (float(chi2.ppf(0.025, 3)), float(chi2.ppf(0.975, 3)))
+"""Two-sided 95% chi-square interval of a single 3-DoF NEES sample: (0.216, 9.35)."""
+
+
+def evaluation_times(ds: Dataset, warmup_s: float = DEFAULT_WARMUP_S) -> np.ndarray:
+    """The metric grid: GNSS epoch times at or after ``warmup_s``."""
+    t = ds.t_gnss[ds.t_gnss >= warmup_s - 1e-9]
+    if t.size == 0:
+        raise ValueError(f"no evaluation epochs: the run is shorter than the warm-up {warmup_s} s")
+    return t
+
+
+@dataclass(frozen=True)
+class PositionMetrics:
+    """Position accuracy of one UAV's solution (metres)."""
+
+    rmse_ecef_m: dict
+    rmse_enu_m: dict
+    rmse_3d_m: float
+    max_3d_m: float
+    nees_pos_mean: float
+    nees_pos_in_95: float
+    n_epochs: int
+    warmup_s: float
+
+    def as_dict(self) -> dict:
+        return {
+            "rmse_ecef_m": self.rmse_ecef_m,
+            "rmse_enu_m": self.rmse_enu_m,
+            "rmse_3d_m": self.rmse_3d_m,
+            "max_3d_m": self.max_3d_m,
+            "nees_pos_mean": self.nees_pos_mean,
+            "nees_pos_in_95": self.nees_pos_in_95,
+            "n_epochs": self.n_epochs,
+            "warmup_s": self.warmup_s,
+        }
+
+
+def position_errors(sol: Solution, ds: Dataset, t_eval) -> tuple[np.ndarray, np.ndarray]:
+    """Position error (estimate - truth) in ECEF (N, 3) and the solution's covariance (N, 3, 3)."""
+    rows = sol.at(t_eval)
+    k = np.rint(np.asarray(t_eval) / ds.dt_imu).astype(np.int64)
+    err = sol.ecef[rows] - ds.truth_ecef[sol.uav, k]
+    return err, sol.cov_ecef[rows]
+
+
+def position_metrics(sol: Solution, ds: Dataset, warmup_s: float = DEFAULT_WARMUP_S
+                     ) -> PositionMetrics:
+    """RMSE per ECEF and ENU axis, 3D RMSE and position NEES of ``sol`` against truth.
+
+    The ENU axes are those of the local level at the scenario origin (the swarm stays within a
+    few km of it, so this differs from the vehicle's own ENU by < 0.05 deg).
+    NEES_k = e_k^T P_k^-1 e_k with the solution's ECEF position covariance (3 DoF; a consistent
+    estimator has mean 3 and 95% of samples inside :data:`NEES_BOUNDS_95_3DOF`).
+    """
+    t_eval = evaluation_times(ds, warmup_s)
+    err, cov = position_errors(sol, ds, t_eval)
+    enu = err @ geodesy.R_en_from_lla(ds.origin_lla)
+    rms = lambda x: float(np.sqrt(np.mean(x**2)))  # noqa: E731
+    finite_cov = np.all(np.isfinite(cov), axis=(1, 2))
+    if finite_cov.any():
+        # Solve instead of inverting: covariances of a well-aided solution reach 1e-2 m^2 and
+        # better, and the explicit inverse loses digits there.
+        sol_e = np.linalg.solve(cov[finite_cov], err[finite_cov][..., None])[..., 0]
+        nees = np.einsum("ni,ni->n", err[finite_cov], sol_e)
+        lo, hi = NEES_BOUNDS_95_3DOF
+        nees_mean = float(np.mean(nees))
+        in95 = float(np.mean((nees >= lo) & (nees <= hi)))
+    else:
+        nees_mean = in95 = float("nan")
+    d3 = np.linalg.norm(err, axis=-1)
+    return PositionMetrics(
+        rmse_ecef_m={"x": rms(err[:, 0]), "y": rms(err[:, 1]), "z": rms(err[:, 2])},
+        rmse_enu_m={"e": rms(enu[:, 0]), "n": rms(enu[:, 1]), "u": rms(enu[:, 2])},
+        rmse_3d_m=rms(d3),
+        max_3d_m=float(d3.max()),
+        nees_pos_mean=nees_mean,
+        nees_pos_in_95=in95,
+        n_epochs=int(t_eval.size),
+        warmup_s=float(warmup_s),
+    )
+
+
+def improvement_factors(before: PositionMetrics, after: PositionMetrics) -> dict:
+    """RMSE ratio before / after per ECEF axis and in 3D (> 1 means ``after`` is better)."""
+    out = {ax: before.rmse_ecef_m[ax] / after.rmse_ecef_m[ax] for ax in ("x", "y", "z")}
+    out["3d"] = before.rmse_3d_m / after.rmse_3d_m
+    return out
+
+
+@dataclass(frozen=True)
+class DetectionScores:
+    """Per-sample NLOS detection scores against the true mask."""
+
+    precision: float
+    recall: float
+    mean_delay_s: float
+    missed_events: int
+    n_events: int
+    false_alarm_rate: float
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def detection_scores(flags, truth_mask, t_s) -> DetectionScores:
+    """Precision, recall (per sample), mean detection delay (per event) of NLOS flags.
+
+    Parameters
+    ----------
+    flags, truth_mask : array_like of bool, shape (W, M)
+        Detected and true NLOS state per link and UWB epoch.
+    t_s : array_like, shape (M,)
+        UWB epoch times [s].
+
+    Notes
+    -----
+    An event is a maximal run of true NLOS samples on one link; its delay is the time from its
+    first sample to the first flagged sample inside it (events never flagged count as missed and
+    are left out of the mean delay). ``false_alarm_rate`` is the fraction of LOS samples flagged.
+    """
+    f = np.asarray(flags, dtype=bool)
+    m = np.asarray(truth_mask, dtype=bool)
+    t = np.asarray(t_s, dtype=float)
+    tp = np.sum(f & m)
+    fp = np.sum(f & ~m)
+    fn = np.sum(~f & m)
+    precision = float(tp / (tp + fp)) if tp + fp else float("nan")
+    recall = float(tp / (tp + fn)) if tp + fn else float("nan")
+    delays, missed, n_events = [], 0, 0
+    for w in range(m.shape[0]):
+        edges = np.diff(np.concatenate([[0], m[w].astype(np.int8), [0]]))
+        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
+            n_events += 1
+            hit = np.flatnonzero(f[w, a:b])
+            if hit.size:
+                delays.append(t[a + hit[0]] - t[a])
+            else:
+                missed += 1
+    n_los = np.sum(~m)
+    return DetectionScores(
+        precision=precision,
+        recall=recall,
+        mean_delay_s=float(np.mean(delays)) if delays else float("nan"),
+        missed_events=int(missed),
+        n_events=int(n_events),
+        false_alarm_rate=float(fp / n_los) if n_los else float("nan"),
+    )

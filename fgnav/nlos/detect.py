@@ -1,0 +1,156 @@
+"""NLOS identification (thesis sec. 5.1, extended per DESIGN.md item 4) and compensation (5.2).
+
+Detector, per link, causal, one UWB epoch at a time:
+
+* residual ``r_k = rho_k - rho_hat_k``: the measured range minus the range predicted from the
+  host's INS (pre-update) position and the wingman's shared position. The prediction removes the
+  formation's motion, so the thesis' distance-change test becomes a test on the change of the
+  residual;
+* reference level ``ref``: exponentially weighted mean of the residuals of samples judged LOS
+  (absorbs the slowly varying prediction error and the SDS-TWR clock-drift bias k r);
+* step 1 (thesis' distance-change test): NLOS when ``r_k - ref > Lambda`` with
+  ``Lambda = 2 v_max dT + sigma_UWB + sigma_IMU`` (thesis eq. in 5.1), ``dT`` the time since the
+  link's last LOS sample and ``v_max`` a bound on the relative-velocity error of the prediction.
+  One-sided: NLOS errors are positive;
+* step 2 (thesis' standard-deviation test, applied when step 1 does not fire): NLOS when the
+  standard deviation of the link's last ``std_window`` residuals since its last state change,
+  smoothed by a 3-point moving average, exceeds ``std_factor * sigma_UWB``;
+* hold (DESIGN item 4): the state is the result of these tests on every sample, so a link stays
+  NLOS for as long as its residual stays above the reference, not only at the event's edges.
+
+Compensation, for flagged links: ``D_real = alpha D_INS + (1 - alpha) D_simu`` (thesis eq. in
+5.2) with ``alpha`` from Table 5.1 by the host's visible satellite count, linearly interpolated
+between the table's rows (8: 0.12, 6: 0.23, 3: 0.47, 1: 0.91) and held constant outside
+(DESIGN item 5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["DetectorConfig", "NlosDetector", "alpha_for_satellites", "ALPHA_TABLE_5_1",
+           "compensate"]
+
+ALPHA_TABLE_5_1 = {8: 0.12, 6: 0.23, 3: 0.47, 1: 0.91}
+"""Thesis Table 5.1: compensation weight alpha by the host's number of visible satellites."""
+
+
+def alpha_for_satellites(n_visible) -> float:
+    """Compensation weight alpha for ``n_visible`` host satellites (Table 5.1, interpolated).
+
+    Between the table's rows alpha is interpolated linearly in the satellite count; below 1
+    satellite (0) alpha = 0.91 and above 8 alpha = 0.12 (held constant; DESIGN item 5).
+    """
+    n = np.array(sorted(ALPHA_TABLE_5_1))
+    a = np.array([ALPHA_TABLE_5_1[k] for k in n])
+    return float(np.interp(n_visible, n, a))
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Parameters of :class:`NlosDetector` (defaults documented in the module docstring).
+
+    Attributes
+    ----------
+    v_max_mps : float
+        Bound on the relative-velocity error of the range prediction [m/s] (the thesis' v_max;
+        the prediction already removes the true relative motion).
+    sigma_uwb_m : float
+        UWB LOS noise 1-sigma [m].
+    sigma_ins_m : float
+        Short-term error of the INS-predicted range [m] (the thesis' sigma_IMU).
+    std_window : int
+        Samples of the standard-deviation test (thesis step 2).
+    std_factor : float
+        The std test fires above ``std_factor * sigma_uwb_m``.
+    ref_gain : float
+        Gain of the exponentially weighted LOS reference level (per LOS sample).
+    """
+
+    v_max_mps: float = 2.0
+    sigma_uwb_m: float = 0.15
+    sigma_ins_m: float = 0.5
+    std_window: int = 5
+    std_factor: float = 4.0
+    ref_gain: float = 0.05
+
+    def threshold_m(self, dT_s):
+        """Lambda = 2 v_max dT + sigma_UWB + sigma_IMU [m] (thesis sec. 5.1)."""
+        return 2.0 * self.v_max_mps * np.asarray(dT_s) + self.sigma_uwb_m + self.sigma_ins_m
+
+
+class NlosDetector:
+    """Causal per-link NLOS detector; feed one UWB epoch at a time with :meth:`update`."""
+
+    def __init__(self, n_links: int, cfg: DetectorConfig = DetectorConfig()):
+        self.cfg = cfg
+        self.n = n_links
+        self.ref = np.full(n_links, np.nan)
+        self.t_los = np.full(n_links, np.nan)
+        self.state = np.zeros(n_links, dtype=bool)
+        self._hist: list[list[float]] = [[] for _ in range(n_links)]
+
+    def update(self, t_s: float, ranges_m, predicted_m) -> np.ndarray:
+        """Classify the links at one epoch.
+
+        Parameters
+        ----------
+        t_s : float
+            Epoch time [s].
+        ranges_m : array_like, shape (W,)
+            Measured ranges [m]; NaN = no measurement (state held).
+        predicted_m : array_like, shape (W,)
+            Ranges predicted from the INS / shared positions [m].
+
+        Returns
+        -------
+        flags : ndarray of bool, shape (W,)
+            True where the link is judged NLOS at this epoch.
+        """
+        cfg = self.cfg
+        r = np.asarray(ranges_m, dtype=float) - np.asarray(predicted_m, dtype=float)
+        flags = self.state.copy()
+        for i in range(self.n):
+            if not np.isfinite(r[i]):
+                continue
+            if not np.isfinite(self.ref[i]):
+                # First sample of the link: it sets the reference (no history to test against).
+                self.ref[i] = r[i]
+                self.t_los[i] = t_s
+                self._hist[i] = [r[i]]
+                flags[i] = False
+                continue
+            level = r[i] - self.ref[i]
+            nlos = bool(level > cfg.threshold_m(t_s - self.t_los[i]))
+            hist = self._hist[i]
+            if not nlos and len(hist) >= cfg.std_window - 1:
+                window = np.array(hist[-(cfg.std_window - 1):] + [r[i]])
+                smooth = np.convolve(window, np.ones(3) / 3.0, mode="valid")
+                nlos = bool(np.std(smooth) * np.sqrt(3.0) > cfg.std_factor * cfg.sigma_uwb_m)
+            if nlos != self.state[i]:
+                hist = []  # the std test looks only at samples since the last state change
+            hist.append(r[i])
+            self._hist[i] = hist[-cfg.std_window:]
+            if not nlos:
+                self.ref[i] += cfg.ref_gain * (r[i] - self.ref[i])
+                self.t_los[i] = t_s
+            self.state[i] = nlos
+            flags[i] = nlos
+        return flags
+
+
+def compensate(d_ins_m, d_simu_m, n_visible) -> np.ndarray:
+    """Reconstructed distance D_real = alpha D_INS + (1 - alpha) D_simu (thesis sec. 5.2).
+
+    Parameters
+    ----------
+    d_ins_m, d_simu_m : array_like, shape (W,)
+        Distances from the INS outputs at the current time and from the previous cooperative
+        posterior predicted to the current time [m].
+    n_visible : int
+        Host's visible satellites (selects alpha, :func:`alpha_for_satellites`).
+    """
+    a = alpha_for_satellites(n_visible)
+    return a * np.asarray(d_ins_m, dtype=float) + (1.0 - a) * np.asarray(d_simu_m, dtype=float)

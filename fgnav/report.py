@@ -1,0 +1,136 @@
+"""Run reports: ``report.json`` (schema in README "report.json"), ``report.md`` and the
+thesis-style tables printed by ``fgnav run``. Files are written atomically."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+__all__ = ["write_atomic", "thesis_tables", "format_pipeline_table", "format_thesis_table",
+           "write_report"]
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def thesis_tables() -> dict:
+    """The thesis' published numbers (``fgnav/data/thesis_tables.toml``), by table id."""
+    text = resources.files("fgnav").joinpath("data/thesis_tables.toml").read_text()
+    return tomllib.loads(text)
+
+
+def thesis_table_for(method: str, host_visible: int) -> tuple[str, dict] | tuple[None, None]:
+    """The thesis table of ``method`` ('detect' -> ch. 7, 'irwgh' -> ch. 8) for a satellite
+    count, or (None, None) when the thesis has none."""
+    for tid, tab in thesis_tables().items():
+        if tab.get("method") == method and tab.get("host_visible") == host_visible:
+            return tid, tab
+    return None, None
+
+
+def _f(x, nd=3):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:.{nd}f}"
+
+
+def format_thesis_table(before: dict, after: dict, method: str, host_visible: int,
+                        label_before: str, label_after: str) -> str:
+    """Markdown table like thesis Table 7.x / 8.x: RMSE without / with processing and the
+    improvement factor per ECEF axis, ours beside the thesis' published values."""
+    tid, tab = thesis_table_for(method, host_visible)
+    title = (f"Host RMSE, {host_visible} visible satellites: {label_before} -> {label_after}"
+             + (f" (thesis Table {tid.split('_', 1)[1].replace('_', '.')})" if tid else ""))
+    lines = [title, ""]
+    head = "| axis | without (m) | with (m) | factor |"
+    sep = "|---|---|---|---|"
+    if tab:
+        head = head[:-1] + " thesis without | thesis with | thesis factor |"
+        sep += "---|---|---|"
+    lines += [head, sep]
+    for ax in ("x", "y", "z"):
+        b = before["rmse_ecef_m"][ax]
+        a = after["rmse_ecef_m"][ax]
+        row = f"| {ax} | {_f(b, 4)} | {_f(a, 4)} | {_f(b / a if a else float('nan'), 2)} |"
+        if tab:
+            row += (f" {tab['without'][ax]:.4f} | {tab['with'][ax]:.4f} |"
+                    f" {tab['factor'][ax]:.2f} |")
+        lines.append(row)
+    b3, a3 = before["rmse_3d_m"], after["rmse_3d_m"]
+    row = f"| 3D | {_f(b3, 4)} | {_f(a3, 4)} | {_f(b3 / a3 if a3 else float('nan'), 2)} |"
+    if tab:
+        row += " - | - | - |"
+    lines.append(row)
+    return "\n".join(lines)
+
+
+def format_pipeline_table(rows: list[dict]) -> str:
+    """Markdown table of every pipeline row: host RMSE per axis, 3D, NEES, runtime."""
+    lines = [
+        "| pipeline | mode | x (m) | y (m) | z (m) | E (m) | N (m) | U (m) | 3D (m) | NEES |"
+        " runtime (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        h = r["host"]
+        e, n = h["rmse_ecef_m"], h["rmse_enu_m"]
+        lines.append(
+            f"| {r['name']}{' (bound)' if r.get('reads_truth') else ''} | {r['mode']} |"
+            f" {_f(e['x'])} | {_f(e['y'])} | {_f(e['z'])} | {_f(n['e'])} | {_f(n['n'])} |"
+            f" {_f(n['u'])} | {_f(h['rmse_3d_m'])} | {_f(h['nees_pos_mean'], 2)} |"
+            f" {_f(r['runtime_s'], 1)} |"
+        )
+    return "\n".join(lines)
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _clean(o):
+    """Replace non-finite floats by None (JSON has no NaN)."""
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    return o
+
+
+def write_report(out_dir: Path, report: dict, markdown: str) -> tuple[Path, Path]:
+    """Write ``report.json`` and ``report.md`` into ``out_dir`` (atomically each)."""
+    out_dir = Path(out_dir)
+    text = json.dumps(_clean(json.loads(json.dumps(report, default=_json_default))), indent=2,
+                      allow_nan=False)
+    pj, pm = out_dir / "report.json", out_dir / "report.md"
+    write_atomic(pj, text + "\n")
+    write_atomic(pm, markdown)
+    return pj, pm
