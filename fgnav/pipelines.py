@@ -273,7 +273,10 @@ class DetectCompensate(_Processor):
 
         d = ctx.host_ecef_pred_m[None, :] - ctx.wing_ecef_m
         d_ins = np.linalg.norm(d, axis=-1)
-        flags = self.det.update(ctx.t_s, ctx.ranges_m, d_ins)
+        e = d / d_ins[:, None]
+        var_pred = np.einsum("wi,ij,wj->w", e, ctx.host_cov_ecef_pred_m2, e)
+        var_wing = np.einsum("wi,wij,wj->w", e, ctx.wing_cov_ecef_m2, e)
+        flags = self.det.update(ctx.t_s, ctx.ranges_m, d_ins, np.sqrt(var_pred + var_wing))
         use = np.array(ctx.ranges_m, dtype=float)
         extra = np.zeros(use.shape)
         if flags.any():
@@ -286,8 +289,6 @@ class DetectCompensate(_Processor):
                 host_simu = ctx.host_ecef_pred_m
             d_simu = np.linalg.norm(host_simu[None, :] - ctx.wing_ecef_m, axis=-1)
             d_real = compensate(d_ins, d_simu, ctx.n_sats)
-            e = d / d_ins[:, None]
-            var_pred = np.einsum("wi,ij,wj->w", e, ctx.host_cov_ecef_pred_m2, e)
             use[flags] = d_real[flags]
             extra[flags] = var_pred[flags]
         return self._store(ctx.m, use, extra, flags)

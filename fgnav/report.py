@@ -64,7 +64,7 @@ def format_thesis_table(before: dict, after: dict, method: str, host_visible: in
     head = "| axis | without (m) | with (m) | factor |"
     sep = "|---|---|---|---|"
     if tab:
-        head = head[:-1] + " thesis without | thesis with | thesis factor |"
+        head += " thesis without | thesis with | thesis factor |"
         sep += "---|---|---|"
     lines += [head, sep]
     for ax in ("x", "y", "z"):

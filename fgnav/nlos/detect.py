@@ -14,9 +14,13 @@ Detector, per link, causal, one UWB epoch at a time:
   One-sided: NLOS errors are positive;
 * step 2 (thesis' standard-deviation test, applied when step 1 does not fire): NLOS when the
   standard deviation of the link's last ``std_window`` residuals since its last state change,
-  smoothed by a 3-point moving average, exceeds ``std_factor * sigma_UWB``;
-* hold (DESIGN item 4): the state is the result of these tests on every sample, so a link stays
-  NLOS for as long as its residual stays above the reference, not only at the event's edges.
+  smoothed by a 3-point moving average, exceeds ``std_factor * sigma_LOS`` with
+  ``sigma_LOS = sqrt(sigma_UWB^2 + sd_pred^2)`` (sd_pred: the predicted range's 1-sigma, which
+  covers the steps of the prediction at GNSS updates);
+* hold (DESIGN item 4): once NLOS, a link stays NLOS for as long as its residual stays above
+  the reference (level test alone, every sample), not only at the event's edges; a link held
+  longer than ``max_hold_s`` is re-baselined (its offset is taken as the new LOS level).
+* the threshold's sigma_IMU is ``max(sigma_ins_m, sd of the predicted range)``.
 
 Compensation, for flagged links: ``D_real = alpha D_INS + (1 - alpha) D_simu`` (thesis eq. in
 5.2) with ``alpha`` from Table 5.1 by the host's visible satellite count, linearly interpolated
@@ -67,6 +71,9 @@ class DetectorConfig:
         The std test fires above ``std_factor * sigma_uwb_m``.
     ref_gain : float
         Gain of the exponentially weighted LOS reference level (per LOS sample).
+    max_hold_s : float
+        A link flagged NLOS for longer than this [s] is re-baselined: its current residual
+        becomes the new LOS reference (recovers from a lasting prediction offset).
     """
 
     v_max_mps: float = 2.0
@@ -74,7 +81,8 @@ class DetectorConfig:
     sigma_ins_m: float = 0.5
     std_window: int = 5
     std_factor: float = 4.0
-    ref_gain: float = 0.05
+    ref_gain: float = 0.2
+    max_hold_s: float = 10.0
 
     def threshold_m(self, dT_s):
         """Lambda = 2 v_max dT + sigma_UWB + sigma_IMU [m] (thesis sec. 5.1)."""
@@ -91,8 +99,9 @@ class NlosDetector:
         self.t_los = np.full(n_links, np.nan)
         self.state = np.zeros(n_links, dtype=bool)
         self._hist: list[list[float]] = [[] for _ in range(n_links)]
+        self.n_rebaselined = 0
 
-    def update(self, t_s: float, ranges_m, predicted_m) -> np.ndarray:
+    def update(self, t_s: float, ranges_m, predicted_m, predicted_sd_m=None) -> np.ndarray:
         """Classify the links at one epoch.
 
         Parameters
@@ -103,6 +112,10 @@ class NlosDetector:
             Measured ranges [m]; NaN = no measurement (state held).
         predicted_m : array_like, shape (W,)
             Ranges predicted from the INS / shared positions [m].
+        predicted_sd_m : array_like, shape (W,), optional
+            1-sigma of the predicted ranges [m] (host and wingman covariances along the line of
+            sight). The threshold's sigma_IMU term is ``max(cfg.sigma_ins_m, predicted_sd_m)``,
+            so a converging filter does not read its own corrections as NLOS jumps.
 
         Returns
         -------
@@ -111,6 +124,7 @@ class NlosDetector:
         """
         cfg = self.cfg
         r = np.asarray(ranges_m, dtype=float) - np.asarray(predicted_m, dtype=float)
+        sd = np.zeros(self.n) if predicted_sd_m is None else np.asarray(predicted_sd_m, float)
         flags = self.state.copy()
         for i in range(self.n):
             if not np.isfinite(r[i]):
@@ -122,20 +136,33 @@ class NlosDetector:
                 self._hist[i] = [r[i]]
                 flags[i] = False
                 continue
+            dT = t_s - self.t_los[i]
+            sd_i = float(sd[i]) if np.isfinite(sd[i]) else 0.0
+            lam = 2.0 * cfg.v_max_mps * dT + cfg.sigma_uwb_m + max(cfg.sigma_ins_m, sd_i)
             level = r[i] - self.ref[i]
-            nlos = bool(level > cfg.threshold_m(t_s - self.t_los[i]))
+            nlos = bool(level > lam)
             hist = self._hist[i]
-            if not nlos and len(hist) >= cfg.std_window - 1:
+            if self.state[i]:
+                # Held through the event by the level test alone (DESIGN item 4); an offset
+                # that lasts longer than max_hold_s is taken as a new LOS level.
+                if nlos and dT > cfg.max_hold_s:
+                    self.ref[i] = r[i]
+                    self.n_rebaselined += 1
+                    nlos = False
+            elif not nlos and len(hist) >= cfg.std_window - 1:
+                # Thesis step 2 on LOS history: 3-point moving average, whose std is that of
+                # white noise / sqrt(3); rescaled so that the test compares with sigma_UWB.
                 window = np.array(hist[-(cfg.std_window - 1):] + [r[i]])
                 smooth = np.convolve(window, np.ones(3) / 3.0, mode="valid")
-                nlos = bool(np.std(smooth) * np.sqrt(3.0) > cfg.std_factor * cfg.sigma_uwb_m)
+                sd_los = np.hypot(cfg.sigma_uwb_m, sd_i)
+                nlos = bool(np.std(smooth) * np.sqrt(3.0) > cfg.std_factor * sd_los)
             if nlos != self.state[i]:
                 hist = []  # the std test looks only at samples since the last state change
-            hist.append(r[i])
-            self._hist[i] = hist[-cfg.std_window:]
             if not nlos:
+                hist.append(r[i])
                 self.ref[i] += cfg.ref_gain * (r[i] - self.ref[i])
                 self.t_los[i] = t_s
+            self._hist[i] = hist[-cfg.std_window:]
             self.state[i] = nlos
             flags[i] = nlos
         return flags
