@@ -83,7 +83,8 @@ def get(name: str) -> PipelineSpec:
     if name not in REGISTRY:
         from fgnav.scenario import ScenarioError
 
-        raise ScenarioError("pipelines", f"unknown pipeline {name!r} (known: {', '.join(REGISTRY)})")
+        known = ", ".join(REGISTRY)
+        raise ScenarioError("pipelines", f"unknown pipeline {name!r} (known: {known})")
     return REGISTRY[name]
 
 
