@@ -313,15 +313,19 @@ class Rwgh(_Processor):
         self.min_subset = min_subset
         self.record.solves = np.zeros(ds.t_uwb.size, dtype=np.int64)
         self.sigma = ds.scenario.uwb.sigma_m
+        self.n_rejected = 0
 
     def __call__(self, ctx):
-        from fgnav.nlos.rwgh import improved_rwgh, rwgh
+        from fgnav.nlos.trilateration import improved_rwgh, rwgh
 
         ranges = np.asarray(ctx.ranges_m, dtype=float)
         if np.isfinite(ranges).sum() < max(self.min_subset, 4):
             return self._store(ctx.m, ranges, np.zeros(ranges.shape),
                                np.zeros(ranges.shape, dtype=bool))
-        prior_sd = float(np.sqrt(max(np.trace(ctx.host_cov_ecef_pred_m2) / 3.0, 1e-4)))
+        # The prior (host INS prediction) seeds the subset solves and gates subsets whose fix
+        # lies far from it; its sigma gets a 1 m floor because the cooperative filter's own
+        # covariance is optimistic (NEES well above 3 with time-correlated wingman errors).
+        prior_sd = max(float(np.sqrt(np.trace(ctx.host_cov_ecef_pred_m2) / 3.0)), 1.0)
         try:
             if self.improved:
                 res = improved_rwgh(ctx.wing_ecef_m, ranges, prior=ctx.host_ecef_pred_m,
@@ -331,9 +335,16 @@ class Rwgh(_Processor):
                 res = rwgh(ctx.wing_ecef_m, ranges, prior=ctx.host_ecef_pred_m,
                            prior_sigma=prior_sd, min_subset=self.min_subset)
         except ValueError:
-            # Degenerate geometry at this epoch: fall back to the raw ranges (documented).
-            return self._store(ctx.m, ranges, np.zeros(ranges.shape),
-                               np.zeros(ranges.shape, dtype=bool))
+            res = None
+        if res is None or res.fallback is not None:
+            # Degenerate geometry, or no subset consistent with the prediction (e.g. 7 of 9
+            # links NLOS): no trustworthy fix, so this epoch's ranges are all dropped.
+            if res is not None:
+                self.record.solves[ctx.m] = res.n_solves
+            self.n_rejected += 1
+            nan = np.full(ranges.shape, np.nan)
+            return self._store(ctx.m, nan, np.zeros(ranges.shape),
+                               np.isfinite(ranges))
         self.record.solves[ctx.m] = res.n_solves
         corrected = np.asarray(res.corrected_ranges, dtype=float)
         flags = np.isfinite(ranges) & (ranges - corrected > 4.0 * self.sigma + 1.0)

@@ -1,0 +1,22 @@
+"""NLOS handling of UWB ranges: identification and compensation (thesis ch. 5), trilateration
+and (improved) residual weighting RWGH (thesis ch. 6)."""
+
+from fgnav.nlos.detect import (
+    ALPHA_TABLE_5_1,
+    DetectorConfig,
+    NlosDetector,
+    alpha_for_satellites,
+    compensate,
+)
+from fgnav.nlos.trilateration import RwghResult, improved_rwgh, rwgh
+
+__all__ = [
+    "ALPHA_TABLE_5_1",
+    "DetectorConfig",
+    "NlosDetector",
+    "RwghResult",
+    "alpha_for_satellites",
+    "compensate",
+    "improved_rwgh",
+    "rwgh",
+]
