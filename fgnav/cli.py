@@ -127,6 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pr.add_argument("--out", type=Path, default=None, help="run folder (default results/...)")
     pr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    pr.add_argument(
+        "--exponent-sweep",
+        action="store_true",
+        help="also run ekf:irwgh with weight exponents 2, 4, 6, 8, 10 (thesis Table 6.1)",
+    )
+    pr.add_argument("--no-figures", dest="figures", action="store_false", help="skip the PNGs")
     pr.set_defaults(func=cmd_run)
     return p
 

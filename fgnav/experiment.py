@@ -108,6 +108,19 @@ def render_markdown(report: dict, dataset_summary: str) -> str:
     for t in thesis_style_tables(report):
         lines += [t, ""]
     lines += ["## All pipelines", "", format_pipeline_table(report["pipelines"]), ""]
+    if "exponent_sweep" in report:
+        from fgnav.report import thesis_tables
+
+        thesis = thesis_tables()["table_6_1"]
+        ref = dict(zip(thesis["exponent"], thesis["rmse_m"], strict=True))
+        lines += ["## Improved RWGH weight exponent (thesis Table 6.1)", "",
+                  "| exponent p | host 3D RMSE (m) | thesis RMSE (m) |", "|---|---|---|"]
+        for r in report["exponent_sweep"]:
+            th = ref.get(r["exponent"])
+            lines.append(f"| {r['exponent']} | {r['rmse_3d_m']:.4f} |"
+                         f" {'-' if th is None else f'{th:.2f}'} |")
+        lines += ["", "The thesis does not say which RMSE its Table 6.1 is (3D or one axis);"
+                  " ours is the host's 3D RMSE.", ""]
     det = [(p["name"], p["nlos_detection"]) for p in report["pipelines"] if "nlos_detection" in p]
     if det:
         lines += ["## NLOS detection (per sample, against the true mask)", "",
@@ -163,6 +176,11 @@ def main_run(args) -> int:
     t0 = time.perf_counter()
     results, ctx = run_experiment(ds, names, progress=tty)
     report = build_report(ds, results, ctx)
+    if getattr(args, "exponent_sweep", False):
+        from fgnav.pipelines import exponent_sweep
+
+        say("exponent sweep (thesis Table 6.1)")
+        report["exponent_sweep"] = exponent_sweep(ctx)
     report["total_runtime_s"] = time.perf_counter() - t0
     md = render_markdown(report, summary)
     out = args.out or default_out_dir(ds)

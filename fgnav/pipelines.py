@@ -380,6 +380,21 @@ register(PipelineSpec("ekf:irwgh", "ekf", "irwgh",
                       _run_ekf("irwgh")))
 
 
+def exponent_sweep(ctx: RunContext, exponents=(2, 4, 6, 8, 10)) -> list[dict]:
+    """Thesis Table 6.1: ``ekf:irwgh`` host RMSE for each weight exponent p (same dataset)."""
+    from fgnav.ekf import run_cooperative
+
+    rows = []
+    for p in exponents:
+        t0 = time.perf_counter()
+        proc = Rwgh(ctx.ds, improved=True, exponent=float(p))
+        host = run_cooperative(ctx.ds, ctx.wingmen, ctx.ekf_cfg, proc)
+        m = ctx.metrics(host)
+        rows.append({"exponent": p, "rmse_3d_m": m["rmse_3d_m"], "rmse_ecef_m": m["rmse_ecef_m"],
+                     "runtime_s": time.perf_counter() - t0})
+    return rows
+
+
 def run_pipelines(ctx: RunContext, names: list[str], progress=None) -> list[PipelineResult]:
     """Run the named pipelines on ``ctx.ds`` in order; returns every result row."""
     out = []
