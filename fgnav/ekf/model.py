@@ -1,0 +1,724 @@
+"""Error-state model of the tightly coupled GNSS/INS EKF: state layout, F, Q, h and H.
+
+Everything the filter evaluates lives here as small ``numba`` kernels (scalar geodesy, the
+continuous-time error dynamics, the discretisation, the measurement rows), so the filter loop in
+:mod:`fgnav.ekf.filter` and the tests call the very same code. Thin NumPy wrappers at the bottom
+(:func:`pseudorange_model`, :func:`range_model`, :func:`gnss_rows`, ...) are the public,
+allocation-friendly face of the kernels.
+
+Error state (20 states, DESIGN.md "Where the thesis needs care" item 2)
+------------------------------------------------------------------------
+Every error state is *estimate minus truth*; the closed-loop feedback subtracts it.
+
+=========================  ======  =============================  ==========
+slice                      index   meaning                        unit
+=========================  ======  =============================  ==========
+:data:`ATT`                0:3     tilt phi (E, N, U), psi-angle  rad
+:data:`VEL`                3:6     velocity error (E, N, U)       m/s
+:data:`POS`                6:9     (dlat, dlon, dh)               rad, rad, m
+:data:`BG_CONST`           9:12    gyro constant drift error      rad/s
+:data:`BG_MARKOV`          12:15   gyro 1st-order Markov error    rad/s
+:data:`BA_MARKOV`          15:18   accel 1st-order Markov error   m/s^2
+:data:`CLK_BIAS`           18      receiver clock bias error      m   (c * dt)
+:data:`CLK_DRIFT`          19      receiver clock drift error     m/s (c * ddt/dt)
+=========================  ======  =============================  ==========
+
+The attitude error follows the package convention ``C_nb_est = (I - [phi x]) C_nb_true``
+(first order of ``exp(-[phi x])``). The bias states are errors of the filter's bias *estimates*
+(``b_est - b_true``); the IMU samples are corrected by the estimates before mechanization, so the
+residual gyro error is ``eps = -(dbg_const + dbg_markov) + n_g`` and the residual accelerometer
+error ``nabla = -dba_markov + n_a``. The clock is kept in metres and m/s (``c * dt``) inside the
+filter: the pseudorange Jacobian is then 1 instead of c ~ 3e8, which keeps P well conditioned.
+
+Continuous-time error dynamics (the ENU form of Yan Gongmin's PSINS toolbox, ``etm.m``; Groves
+2013, ch. 14, local-navigation-frame system model, rewritten from NED to ENU; signs for the
+psi-angle convention above)::
+
+    phi'  = phi x w_in + dw_in - C_nb eps
+    dv'   = f_n x phi + v x (2 dw_ie + dw_en) - (2 w_ie + w_en) x dv + C_nb nabla + dg_n
+    dlat' = dv_N / (R_M + h) - v_N (dh + R_M' dlat) / (R_M + h)^2
+    dlon' = dv_E sec / (R_N + h) + v_E sec tan dlat / (R_N + h)
+            - v_E sec (dh + R_N' dlat) / (R_N + h)^2
+    dh'   = dv_U
+    dbg_const' = 0,  dbg_markov' = -dbg_markov / tau_g + w,  dba_markov' = -dba_markov / tau_a + w
+    dclk_b' = dclk_d + w_f,  dclk_d' = w_g
+
+with ``dw_ie = (0, -W sin L, W cos L) dlat`` and ``dw_en`` the full derivative of
+``w_en = (-v_N/(R_M+h), v_E/(R_N+h), v_E tan L/(R_N+h))`` w.r.t. velocity, latitude (including
+``R_M' = dR_M/dlat``, ``R_N' = dR_N/dlat``) and height;
+``dg_n = (0, 0, -(dg/dlat dlat + dg/dh dh))`` from the Somigliana gravity of
+:mod:`fgnav.geodesy`. F is checked against finite differences of the nonlinear mechanization
+in ``tests/test_ekf.py``.
+
+Discretisation (:func:`transition`, :func:`propagate_cov`)
+----------------------------------------------------------
+``Phi = I + F dt + F^2 dt^2 / 2`` (second-order series of ``expm(F dt)``) and the trapezoidal
+van Loan approximation ``Q_d = (Phi Q_c Phi^T + Q_c) dt / 2`` for the INS and IMU-bias states,
+applied as ``P <- Phi (P + Q_c dt/2) Phi^T + Q_c dt/2`` (same result, no extra product). The
+clock pair is decoupled from the rest in F and Q_c, and its exact discretisation
+``[[S_f dt + S_g dt^3/3, S_g dt^2/2], [S_g dt^2/2, S_g dt]]`` (Brown & Hwang 2012, sec. 9.3) is
+used, the same as the simulator's; the trapezoid would overstate the dt^3 term by 3/2.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from fgnav.constants import (
+    C_M_PER_S,
+    GAMMA_EQUATOR_M_PER_S2,
+    OMEGA_IE_RAD_PER_S,
+    SOMIGLIANA_K,
+    WGS84_A_M,
+    WGS84_E2,
+    WGS84_F,
+    WGS84_M,
+)
+from fgnav.scenario import Scenario
+
+__all__ = [
+    "N_STATES",
+    "ATT",
+    "VEL",
+    "POS",
+    "BG_CONST",
+    "BG_MARKOV",
+    "BA_MARKOV",
+    "CLK",
+    "CLK_BIAS",
+    "CLK_DRIFT",
+    "STATE_NAMES",
+    "process_noise",
+    "initial_covariance",
+    "error_dynamics",
+    "transition",
+    "propagate_cov",
+    "propagate_cross",
+    "pseudorange_model",
+    "pseudorange_rate_model",
+    "range_model",
+    "gnss_rows",
+    "range_rows",
+    "pos_cov_ecef",
+]
+
+# ---- state layout ----------------------------------------------------------------------------
+N_STATES = 20
+"""Number of error states."""
+ATT = slice(0, 3)
+"""Tilt error phi (E, N, U) [rad]."""
+VEL = slice(3, 6)
+"""Velocity error (E, N, U) [m/s]."""
+POS = slice(6, 9)
+"""Position error (dlat [rad], dlon [rad], dh [m])."""
+BG_CONST = slice(9, 12)
+"""Gyro constant-drift estimate error (body axes) [rad/s]."""
+BG_MARKOV = slice(12, 15)
+"""Gyro first-order Gauss-Markov drift estimate error [rad/s]."""
+BA_MARKOV = slice(15, 18)
+"""Accelerometer first-order Gauss-Markov bias estimate error [m/s^2]."""
+CLK = slice(18, 20)
+"""Receiver clock (bias [m], drift [m/s])."""
+CLK_BIAS = 18
+"""Receiver clock-bias error, c * dt [m]."""
+CLK_DRIFT = 19
+"""Receiver clock-drift error, c * d(dt)/dt [m/s]."""
+STATE_NAMES = (
+    "phi_E phi_N phi_U dv_E dv_N dv_U dlat dlon dh bgc_x bgc_y bgc_z bgm_x bgm_y bgm_z "
+    "bam_x bam_y bam_z clk_b clk_d"
+).split()
+
+# Integer offsets for the kernels (numba wants compile-time integers, not slice objects).
+_I_ATT, _I_VEL, _I_POS, _I_BGC, _I_BGM, _I_BAM, _I_CLK = 0, 3, 6, 9, 12, 15, 18
+_NX = 18  # INS + IMU-bias states (everything but the clock)
+_NN = 9  # navigation states
+
+# Measurement-variance floors: noise-free scenarios give R = 0, and a zero innovation variance
+# in a direction P has already collapsed would divide 0 by 0. 1 mm (mm/s) is far below any
+# modelled noise.
+VAR_FLOOR_M2 = 1e-6
+"""Smallest pseudorange / range variance used in an update [m^2] (1 mm)^2."""
+VAR_FLOOR_M2_PER_S2 = 1e-6
+"""Smallest pseudorange-rate variance used in an update [m^2/s^2] (1 mm/s)^2."""
+
+
+# ---- scalar geodesy kernels (same formulas as fgnav.geodesy, tested against it) --------------
+@numba.njit(cache=True)
+def _radii_d(lat):
+    """R_M, R_N [m] and their latitude derivatives dR_M/dlat, dR_N/dlat [m/rad]."""
+    sl, cl = math.sin(lat), math.cos(lat)
+    w = 1.0 - WGS84_E2 * sl * sl
+    sw = math.sqrt(w)
+    R_N = WGS84_A_M / sw
+    R_M = WGS84_A_M * (1.0 - WGS84_E2) / (w * sw)
+    # dw/dlat = -2 e2 sin cos
+    dR_N = WGS84_A_M * WGS84_E2 * sl * cl / (w * sw)
+    dR_M = 3.0 * WGS84_A_M * (1.0 - WGS84_E2) * WGS84_E2 * sl * cl / (w * w * sw)
+    return R_M, R_N, dR_M, dR_N
+
+
+@numba.njit(cache=True)
+def _gravity_d(lat, h):
+    """Normal gravity g [m/s^2] (fgnav.geodesy.normal_gravity) and dg/dlat, dg/dh."""
+    s = math.sin(lat)
+    s2 = s * s
+    w = 1.0 - WGS84_E2 * s2
+    g0 = GAMMA_EQUATOR_M_PER_S2 * (1.0 + SOMIGLIANA_K * s2) / math.sqrt(w)
+    sw = math.sqrt(w)
+    dg0_ds2 = GAMMA_EQUATOR_M_PER_S2 * (
+        SOMIGLIANA_K / sw + (1.0 + SOMIGLIANA_K * s2) * 0.5 * WGS84_E2 / (w * sw)
+    )
+    a = WGS84_A_M
+    c = 1.0 - 2.0 / a * (1.0 + WGS84_F + WGS84_M - 2.0 * WGS84_F * s2) * h + 3.0 / a**2 * h * h
+    dc_ds2 = 4.0 * WGS84_F / a * h
+    dc_dh = -2.0 / a * (1.0 + WGS84_F + WGS84_M - 2.0 * WGS84_F * s2) + 6.0 / a**2 * h
+    ds2_dlat = math.sin(2.0 * lat)
+    return g0 * c, (dg0_ds2 * c + g0 * dc_ds2) * ds2_dlat, g0 * dc_dh
+
+
+@numba.njit(cache=True)
+def _lla_to_ecef(lla, r_e):
+    """Geodetic (lat, lon, h) -> ECEF [m] into ``r_e`` (3,)."""
+    lat, lon, h = lla[0], lla[1], lla[2]
+    sl, cl = math.sin(lat), math.cos(lat)
+    R_N = WGS84_A_M / math.sqrt(1.0 - WGS84_E2 * sl * sl)
+    r_e[0] = (R_N + h) * cl * math.cos(lon)
+    r_e[1] = (R_N + h) * cl * math.sin(lon)
+    r_e[2] = (R_N * (1.0 - WGS84_E2) + h) * sl
+
+
+@numba.njit(cache=True)
+def _jac_ecef_lla(lla, J):
+    """d r_e / d (lat, lon, h) into ``J`` (3, 3) (fgnav.geodesy.jacobian_ecef_wrt_lla)."""
+    lat, lon, h = lla[0], lla[1], lla[2]
+    R_M, R_N, _, _ = _radii_d(lat)
+    sl, cl = math.sin(lat), math.cos(lat)
+    so, co = math.sin(lon), math.cos(lon)
+    J[0, 0] = -(R_M + h) * sl * co
+    J[1, 0] = -(R_M + h) * sl * so
+    J[2, 0] = (R_M + h) * cl
+    J[0, 1] = -(R_N + h) * cl * so
+    J[1, 1] = (R_N + h) * cl * co
+    J[2, 1] = 0.0
+    J[0, 2] = cl * co
+    J[1, 2] = cl * so
+    J[2, 2] = sl
+
+
+@numba.njit(cache=True)
+def _R_en(lla, R):
+    """ENU -> ECEF rotation into ``R`` (3, 3); columns East, North, Up."""
+    sl, cl = math.sin(lla[0]), math.cos(lla[0])
+    so, co = math.sin(lla[1]), math.cos(lla[1])
+    R[0, 0], R[1, 0], R[2, 0] = -so, co, 0.0
+    R[0, 1], R[1, 1], R[2, 1] = -sl * co, -sl * so, cl
+    R[0, 2], R[1, 2], R[2, 2] = cl * co, cl * so, sl
+
+
+@numba.njit(cache=True)
+def _pos_cov_ecef(lla, P, r_e, cov_e):
+    """ECEF position ``r_e`` (3,) and its covariance ``cov_e = J P_pos J^T`` (3, 3) [m^2]."""
+    J = np.empty((3, 3))
+    _lla_to_ecef(lla, r_e)
+    _jac_ecef_lla(lla, J)
+    cov_e[:, :] = J @ np.ascontiguousarray(P[_I_POS : _I_POS + 3, _I_POS : _I_POS + 3]) @ J.T
+
+
+# ---- process model ---------------------------------------------------------------------------
+@numba.njit(cache=True)
+def error_dynamics(lla, v_n, C_nb, f_n, inv_tau_g, inv_tau_a, F):
+    """Continuous-time error-state matrix F (module docstring) into ``F`` (20, 20).
+
+    Parameters
+    ----------
+    lla : ndarray, shape (3,)
+        Estimated position (lat [rad], lon [rad], h [m]).
+    v_n : ndarray, shape (3,)
+        Estimated ENU velocity [m/s].
+    C_nb : ndarray, shape (3, 3)
+        Estimated attitude, body RFU -> ENU.
+    f_n : ndarray, shape (3,)
+        Bias-corrected specific force resolved in ENU [m/s^2].
+    inv_tau_g, inv_tau_a : float
+        Inverse Markov correlation times of the gyro drift and accelerometer bias [1/s].
+    F : ndarray, shape (20, 20)
+        Output; fully overwritten.
+    """
+    F[:, :] = 0.0
+    lat, h = lla[0], lla[2]
+    sl, cl = math.sin(lat), math.cos(lat)
+    tl = sl / cl
+    sec = 1.0 / cl
+    R_M, R_N, dR_M, dR_N = _radii_d(lat)
+    rm, rn = R_M + h, R_N + h
+    vE, vN, vU = v_n[0], v_n[1], v_n[2]
+    W = OMEGA_IE_RAD_PER_S
+    w_ie = np.array([0.0, W * cl, W * sl])
+    w_en = np.array([-vN / rm, vE / rn, vE * tl / rn])
+    w_in = w_ie + w_en
+    cor = 2.0 * w_ie + w_en
+    # d w_en / d v
+    Mv = np.zeros((3, 3))
+    Mv[0, 1] = -1.0 / rm
+    Mv[1, 0] = 1.0 / rn
+    Mv[2, 0] = tl / rn
+    # d w_ie / d (lat, lon, h) and d w_en / d (lat, lon, h)
+    Mie = np.zeros((3, 3))
+    Mie[1, 0] = -W * sl
+    Mie[2, 0] = W * cl
+    Men = np.zeros((3, 3))
+    Men[0, 0] = vN * dR_M / (rm * rm)
+    Men[0, 2] = vN / (rm * rm)
+    Men[1, 0] = -vE * dR_N / (rn * rn)
+    Men[1, 2] = -vE / (rn * rn)
+    Men[2, 0] = vE * sec * sec / rn - vE * tl * dR_N / (rn * rn)
+    Men[2, 2] = -vE * tl / (rn * rn)
+    a, p, vv = _I_ATT, _I_POS, _I_VEL
+    # attitude rows: phi x w_in = -[w_in x] phi; + dw_in; + C (dbg_const + dbg_markov)
+    F[a + 0, a + 1] = w_in[2]
+    F[a + 0, a + 2] = -w_in[1]
+    F[a + 1, a + 0] = -w_in[2]
+    F[a + 1, a + 2] = w_in[0]
+    F[a + 2, a + 0] = w_in[1]
+    F[a + 2, a + 1] = -w_in[0]
+    for i in range(3):
+        for j in range(3):
+            F[a + i, vv + j] = Mv[i, j]
+            F[a + i, p + j] = Mie[i, j] + Men[i, j]
+            F[a + i, _I_BGC + j] = C_nb[i, j]
+            F[a + i, _I_BGM + j] = C_nb[i, j]
+            F[vv + i, _I_BAM + j] = -C_nb[i, j]
+    # velocity rows: f_n x phi = [f_n x] phi
+    F[vv + 0, a + 1] = -f_n[2]
+    F[vv + 0, a + 2] = f_n[1]
+    F[vv + 1, a + 0] = f_n[2]
+    F[vv + 1, a + 2] = -f_n[0]
+    F[vv + 2, a + 0] = -f_n[1]
+    F[vv + 2, a + 1] = f_n[0]
+    # v x (M dx) = [v x] M dx ; -(cor x dv) = -[cor x] dv
+    Vx = np.zeros((3, 3))
+    Vx[0, 1], Vx[0, 2], Vx[1, 0] = -vU, vN, vU
+    Vx[1, 2], Vx[2, 0], Vx[2, 1] = -vE, -vN, vE
+    Fvv = Vx @ Mv
+    Fvp = Vx @ (2.0 * Mie + Men)
+    Fvv[0, 1] += cor[2]
+    Fvv[0, 2] -= cor[1]
+    Fvv[1, 0] -= cor[2]
+    Fvv[1, 2] += cor[0]
+    Fvv[2, 0] += cor[1]
+    Fvv[2, 1] -= cor[0]
+    _, dg_dlat, dg_dh = _gravity_d(lat, h)
+    Fvp[2, 0] -= dg_dlat
+    Fvp[2, 2] -= dg_dh
+    for i in range(3):
+        for j in range(3):
+            F[vv + i, vv + j] = Fvv[i, j]
+            F[vv + i, p + j] = Fvp[i, j]
+    # position rows
+    F[p + 0, vv + 1] = 1.0 / rm
+    F[p + 1, vv + 0] = sec / rn
+    F[p + 2, vv + 2] = 1.0
+    F[p + 0, p + 0] = -vN * dR_M / (rm * rm)
+    F[p + 0, p + 2] = -vN / (rm * rm)
+    F[p + 1, p + 0] = vE * sec * tl / rn - vE * sec * dR_N / (rn * rn)
+    F[p + 1, p + 2] = -vE * sec / (rn * rn)
+    # Markov states and clock
+    for i in range(3):
+        F[_I_BGM + i, _I_BGM + i] = -inv_tau_g
+        F[_I_BAM + i, _I_BAM + i] = -inv_tau_a
+    F[_I_CLK, _I_CLK + 1] = 1.0
+
+
+@numba.njit(cache=True)
+def transition(F, dt, Phi):
+    """Second-order transition matrix ``Phi = I + F dt + F^2 dt^2 / 2`` into ``Phi`` (20, 20).
+
+    Uses the structure of :func:`error_dynamics` (IMU-bias rows diagonal, clock decoupled):
+    ``F^2`` needs only the INS rows, ``[F_nn F_nn, F_nn F_nb + F_nb F_bb]``.
+    """
+    n, x = _NN, _NX
+    h2 = 0.5 * dt * dt
+    Phi[:, :] = 0.0
+    # INS rows: Phi[i, :x] = F[i, :x] dt + (F[i, :n] @ F[:n, :x] + F[i, n:x] F_bb) dt^2 / 2
+    for i in range(n):
+        for k in range(n):
+            a = F[i, k]
+            if a != 0.0:
+                for j in range(x):
+                    Phi[i, j] += a * F[k, j]
+        for j in range(n, x):
+            Phi[i, j] += F[i, j] * F[j, j]
+        for j in range(x):
+            Phi[i, j] = F[i, j] * dt + Phi[i, j] * h2
+        Phi[i, i] += 1.0
+    for j in range(n, x):
+        d = F[j, j] * dt
+        Phi[j, j] = 1.0 + d + 0.5 * d * d
+    Phi[x, x] = 1.0
+    Phi[x + 1, x + 1] = 1.0
+    Phi[x, x + 1] = dt
+
+
+@numba.njit(cache=True)
+def propagate_cov(P, Phi, q_c, dt):
+    """One covariance step ``P <- Phi P Phi^T + Q_d`` in place (module docstring).
+
+    Parameters
+    ----------
+    P : ndarray, shape (20, 20)
+        Error covariance, updated in place (kept exactly symmetric).
+    Phi : ndarray, shape (20, 20)
+        Transition matrix from :func:`transition`; its structure is used: the INS rows are
+        full, the IMU-bias rows diagonal, the clock block ``[[1, dt], [0, 1]]`` decoupled.
+    q_c : ndarray, shape (20,)
+        Diagonal of the continuous process-noise PSD ``G Q_c G^T`` (:func:`process_noise`), with
+        the clock entries S_f, S_g [m^2/s, m^2/s^3].
+    dt : float
+        Interval [s].
+    """
+    n, x = _NN, _NX
+    half = 0.5 * dt
+    # trapezoid: P <- Phi (P + Q_c dt/2) Phi^T + Q_c dt/2 on the INS and IMU-bias states
+    for i in range(x):
+        P[i, i] += q_c[i] * half
+    # T = Phi[:n, :x] @ P[:x, :]  (9, 20): INS rows of Phi P
+    T = np.zeros((n, x + 2))
+    for i in range(n):
+        for k in range(x):
+            a = Phi[i, k]
+            if a != 0.0:
+                for j in range(x + 2):
+                    T[i, j] += a * P[k, j]
+    D = np.empty(x - n)
+    for j in range(x - n):
+        D[j] = Phi[n + j, n + j]
+    dtc = Phi[x, x + 1]
+    # INS-INS block: T[:, :x] @ Phi[:n, :x]^T (symmetric: upper triangle, mirrored)
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for k in range(x):
+                acc += T[i, k] * Phi[j, k]
+            P[i, j] = acc
+            P[j, i] = acc
+    # IMU-bias rows: diagonal transition (read the old P before overwriting it)
+    for i in range(x - n):
+        for j in range(i, x - n):
+            P[n + i, n + j] = (D[i] * D[j]) * P[n + i, n + j]
+            P[n + j, n + i] = P[n + i, n + j]
+        for c in range(2):
+            P[n + i, x + c] *= D[i]
+    for i in range(n):
+        for j in range(x - n):
+            P[i, n + j] = T[i, n + j] * D[j]
+            P[n + j, i] = P[i, n + j]
+        P[i, x] = T[i, x]
+        P[i, x + 1] = T[i, x + 1]
+    # cross terms with the clock, right factor Phi_c^T = [[1, 0], [dt, 1]]
+    for i in range(x):
+        P[i, x] += dtc * P[i, x + 1]
+        P[x, i] = P[i, x]
+        P[x + 1, i] = P[i, x + 1]
+    # clock: exact two-state random-walk discretisation
+    Sf, Sg = q_c[x], q_c[x + 1]
+    b, bd, d = P[x, x], P[x, x + 1], P[x + 1, x + 1]
+    P[x, x] = b + 2.0 * dtc * bd + dtc * dtc * d + Sf * dt + Sg * dt**3 / 3.0
+    P[x, x + 1] = bd + dtc * d + Sg * dt * dt / 2.0
+    P[x + 1, x] = P[x, x + 1]
+    P[x + 1, x + 1] = d + Sg * dt
+    for i in range(x):
+        P[i, i] += q_c[i] * half
+
+
+@numba.njit(cache=True)
+def propagate_cross(Pxc, Phi):
+    """Cross-covariance with states outside the filter's dynamics: ``Pxc <- Phi Pxc`` in place.
+
+    Parameters
+    ----------
+    Pxc : ndarray, shape (20, nc)
+    Phi : ndarray, shape (20, 20)
+        From :func:`transition` (its block structure is used).
+    """
+    n, x = _NN, _NX
+    nc = Pxc.shape[1]
+    out = np.zeros((n, nc))
+    for i in range(n):
+        for j in range(x):
+            a = Phi[i, j]
+            if a != 0.0:
+                for c in range(nc):
+                    out[i, c] += a * Pxc[j, c]
+    for j in range(n, x):
+        d = Phi[j, j]
+        for c in range(nc):
+            Pxc[j, c] *= d
+    dtc = Phi[x, x + 1]
+    for c in range(nc):
+        Pxc[x, c] += dtc * Pxc[x + 1, c]
+    for i in range(n):
+        for c in range(nc):
+            Pxc[i, c] = out[i, c]
+
+
+# ---- measurement rows ------------------------------------------------------------------------
+@numba.njit(cache=True)
+def _gnss_geometry(lla, v_n, r_e, J, R, v_e, dv_dlat, dv_dlon):
+    """Receiver ECEF position, J = dr_e/dlla, R_en, v_e = R_en v_n and d(R_en v_n)/dlat, /dlon."""
+    _lla_to_ecef(lla, r_e)
+    _jac_ecef_lla(lla, J)
+    _R_en(lla, R)
+    for i in range(3):
+        v_e[i] = R[i, 0] * v_n[0] + R[i, 1] * v_n[1] + R[i, 2] * v_n[2]
+    sl, cl = math.sin(lla[0]), math.cos(lla[0])
+    so, co = math.sin(lla[1]), math.cos(lla[1])
+    vE, vN, vU = v_n[0], v_n[1], v_n[2]
+    # d east/dlat = 0, d north/dlat = -up, d up/dlat = north
+    for i in range(3):
+        dv_dlat[i] = -vN * R[i, 2] + vU * R[i, 1]
+    # d east/dlon = (-co, -so, 0), d north/dlon = (sl so, -sl co, 0), d up/dlon = (-cl so, cl co, 0)
+    dv_dlon[0] = -vE * co + vN * sl * so - vU * cl * so
+    dv_dlon[1] = -vE * so - vN * sl * co + vU * cl * co
+    dv_dlon[2] = 0.0
+
+
+@numba.njit(cache=True)
+def _pr_prr_rows(r_e, J, R, v_e, dv_dlat, dv_dlon, clk, r_sat, v_sat, h_pr, h_prr):
+    """Predicted pseudorange [m] and rate [m/s] of one satellite and their error-state rows.
+
+    ``z_pr = |r_sat - r_rx| + clk_b``;  ``z_prr = (v_sat - v_rx_e) . u + clk_d`` with
+    ``u = (r_sat - r_rx) / |r_sat - r_rx|`` (the simulator's model). ``h_pr`` and ``h_prr``
+    (20,) are overwritten with d z / d (error state).
+    """
+    u = np.empty(3)
+    dv = np.empty(3)
+    rho = 0.0
+    for i in range(3):
+        u[i] = r_sat[i] - r_e[i]
+        rho += u[i] * u[i]
+    rho = math.sqrt(rho)
+    rate = 0.0
+    for i in range(3):
+        u[i] /= rho
+        dv[i] = v_sat[i] - v_e[i]
+        rate += dv[i] * u[i]
+    h_pr[:] = 0.0
+    h_prr[:] = 0.0
+    # dz_prr/dr_rx = -(dv - (dv.u) u)^T / rho ; dz_prr/dv_e = -u^T
+    g = np.empty(3)
+    for i in range(3):
+        g[i] = -(dv[i] - rate * u[i]) / rho
+    for j in range(3):
+        hp = 0.0
+        hr = 0.0
+        for i in range(3):
+            hp -= u[i] * J[i, j]
+            hr += g[i] * J[i, j]
+        h_pr[_I_POS + j] = hp
+        h_prr[_I_POS + j] = hr
+        hv = 0.0
+        for i in range(3):
+            hv -= u[i] * R[i, j]
+        h_prr[_I_VEL + j] = hv
+    for i in range(3):
+        h_prr[_I_POS + 0] -= u[i] * dv_dlat[i]
+        h_prr[_I_POS + 1] -= u[i] * dv_dlon[i]
+    h_pr[_I_CLK] = 1.0
+    h_prr[_I_CLK + 1] = 1.0
+    return rho + clk[0], rate + clk[1]
+
+
+@numba.njit(cache=True)
+def _range_row(r_e, J, r_wing, h):
+    """Predicted host-wingman range [m], LOS unit vector e = (r_host - r_wing)/rho and the row.
+
+    Thesis sec. 4.2: ``rho_hat = |r_host - r_wing|``, row ``e^T J`` on the position errors (the
+    correct geodetic -> ECEF Jacobian, DESIGN.md item 1). Returns (rho_hat, e); ``h`` (20,)
+    is overwritten.
+    """
+    e = np.empty(3)
+    rho = 0.0
+    for i in range(3):
+        e[i] = r_e[i] - r_wing[i]
+        rho += e[i] * e[i]
+    rho = math.sqrt(rho)
+    h[:] = 0.0
+    if rho <= 0.0:
+        return 0.0, e
+    for i in range(3):
+        e[i] /= rho
+    for j in range(3):
+        s = 0.0
+        for i in range(3):
+            s += e[i] * J[i, j]
+        h[_I_POS + j] = s
+    return rho, e
+
+
+# ---- process noise and initial covariance (Python, run once) ---------------------------------
+def process_noise(scenario: Scenario) -> np.ndarray:
+    """Diagonal of the continuous process-noise PSD ``G Q_c G^T``, shape (20,).
+
+    * attitude: gyro angle random walk PSD ``arw_rpsd^2`` [rad^2/s] (isotropic, so
+      ``C_nb Q C_nb^T = Q``);
+    * velocity: accelerometer velocity random walk PSD ``vrw_rpsd^2`` [m^2/s^3];
+    * position, gyro constant drift: 0 (random constant);
+    * Markov states: driving PSD ``2 sigma^2 / tau`` (steady-state sd sigma);
+    * clock bias / drift: ``S_f = h0/2``, ``S_g = 2 pi^2 h_-2`` times c^2 -> m^2/s, m^2/s^3.
+    """
+    imu, gnss = scenario.imu, scenario.gnss
+    q = np.zeros(N_STATES)
+    q[ATT] = imu.gyro_arw_rpsd**2
+    q[VEL] = imu.accel_vrw_rpsd**2
+    q[BG_MARKOV] = 2.0 * imu.gyro_markov_sd_rad_s**2 / imu.gyro_markov_tau_s
+    q[BA_MARKOV] = 2.0 * imu.accel_markov_sd_m_s2**2 / imu.accel_markov_tau_s
+    q[CLK_BIAS] = (gnss.clock_bias_rpsd * C_M_PER_S) ** 2
+    q[CLK_DRIFT] = (gnss.clock_drift_rpsd * C_M_PER_S) ** 2
+    return q
+
+
+def initial_covariance(scenario: Scenario, lla0) -> np.ndarray:
+    """Initial error covariance P0, shape (20, 20), diagonal.
+
+    Position sd ``init.pos_sd_m`` per ENU axis converted to (lat, lon, h) with the radii at
+    ``lla0``; velocity ``init.vel_sd_mps``; tilt ``init.att_sd_deg``; IMU biases from the
+    IMU spec (steady-state sigmas); clock ``c * gnss.clock_bias_init_sd_s`` [m] and
+    ``c * gnss.clock_drift_init_sd`` [m/s].
+    """
+    from fgnav.geodesy import radii
+
+    ini, imu, gnss = scenario.init, scenario.imu, scenario.gnss
+    lat, h = float(lla0[0]), float(lla0[2])
+    R_M, R_N = radii(lat)
+    sd = np.zeros(N_STATES)
+    sd[ATT] = ini.att_sd_rad
+    sd[VEL] = ini.vel_sd_mps
+    sd[POS] = (
+        ini.pos_sd_m / (R_M + h),
+        ini.pos_sd_m / ((R_N + h) * math.cos(lat)),
+        ini.pos_sd_m,
+    )
+    sd[BG_CONST] = imu.gyro_bias_sd_rad_s
+    sd[BG_MARKOV] = imu.gyro_markov_sd_rad_s
+    sd[BA_MARKOV] = imu.accel_markov_sd_m_s2
+    sd[CLK_BIAS] = gnss.clock_bias_init_sd_s * C_M_PER_S
+    sd[CLK_DRIFT] = gnss.clock_drift_init_sd * C_M_PER_S
+    return np.diag(sd**2)
+
+
+# ---- public NumPy wrappers -------------------------------------------------------------------
+def pseudorange_model(r_rx_e, r_sat_e, clk_m):
+    """Pseudorange ``|r_sat - r_rx| + clk`` and its row w.r.t. ``(r_rx_e, clk_m)``.
+
+    Parameters
+    ----------
+    r_rx_e, r_sat_e : array_like, shape (3,)
+        Receiver and (travel-time corrected) satellite ECEF positions [m].
+    clk_m : float
+        Receiver clock bias c * dt [m].
+
+    Returns
+    -------
+    z_hat_m : float
+    H_row : ndarray, shape (4,)
+        ``[-u^T, 1]`` with ``u`` the receiver -> satellite unit vector.
+    """
+    d = np.asarray(r_sat_e, float) - np.asarray(r_rx_e, float)
+    rho = float(np.linalg.norm(d))
+    return rho + float(clk_m), np.concatenate([-d / rho, [1.0]])
+
+
+def pseudorange_rate_model(r_rx_e, v_rx_e, r_sat_e, v_sat_e, clk_drift_mps):
+    """Pseudorange rate ``(v_sat - v_rx) . u + clk_drift`` and its row w.r.t.
+    ``(r_rx_e, v_rx_e, clk_drift_mps)``, shape (7,) (simulator's model, fgnav.sim.simulate)."""
+    d = np.asarray(r_sat_e, float) - np.asarray(r_rx_e, float)
+    rho = float(np.linalg.norm(d))
+    u = d / rho
+    dv = np.asarray(v_sat_e, float) - np.asarray(v_rx_e, float)
+    rate = float(dv @ u)
+    return rate + float(clk_drift_mps), np.concatenate([-(dv - rate * u) / rho, -u, [1.0]])
+
+
+def range_model(r_host_e, r_wing_e):
+    """Host-wingman range ``|r_host - r_wing|`` [m] and its row w.r.t. ``r_host_e`` (3,):
+    ``e^T = (r_host - r_wing)^T / rho`` (thesis sec. 4.2)."""
+    d = np.asarray(r_host_e, float) - np.asarray(r_wing_e, float)
+    rho = float(np.linalg.norm(d))
+    return rho, d / rho
+
+
+def gnss_rows(lla, v_n, clk, r_sat_e, v_sat_e):
+    """Predicted pseudoranges / rates and their error-state Jacobians (what the filter uses).
+
+    Parameters
+    ----------
+    lla : array_like, shape (3,)
+        Estimated receiver position (lat [rad], lon [rad], h [m]).
+    v_n : array_like, shape (3,)
+        Estimated ENU velocity [m/s].
+    clk : array_like, shape (2,)
+        Estimated clock bias [m] and drift [m/s].
+    r_sat_e, v_sat_e : array_like, shape (S, 3)
+        Satellite ECEF positions [m] and velocities [m/s].
+
+    Returns
+    -------
+    z_pr : ndarray, shape (S,)   [m]
+    H_pr : ndarray, shape (S, 20)
+    z_prr : ndarray, shape (S,)  [m/s]
+    H_prr : ndarray, shape (S, 20)
+    """
+    lla = np.ascontiguousarray(lla, float)
+    v_n = np.ascontiguousarray(v_n, float)
+    clk = np.ascontiguousarray(clk, float)
+    r_sat_e = np.ascontiguousarray(np.atleast_2d(r_sat_e), float)
+    v_sat_e = np.ascontiguousarray(np.atleast_2d(v_sat_e), float)
+    S = r_sat_e.shape[0]
+    r_e, v_e, dla, dlo = (np.empty(3) for _ in range(4))
+    J, R = np.empty((3, 3)), np.empty((3, 3))
+    _gnss_geometry(lla, v_n, r_e, J, R, v_e, dla, dlo)
+    z_pr, z_prr = np.empty(S), np.empty(S)
+    H_pr, H_prr = np.empty((S, N_STATES)), np.empty((S, N_STATES))
+    for s in range(S):
+        z_pr[s], z_prr[s] = _pr_prr_rows(
+            r_e, J, R, v_e, dla, dlo, clk, r_sat_e[s], v_sat_e[s], H_pr[s], H_prr[s]
+        )
+    return z_pr, H_pr, z_prr, H_prr
+
+
+def range_rows(lla_host, r_wing_e):
+    """Predicted host-wingman ranges and their error-state rows (thesis sec. 4.2).
+
+    Parameters
+    ----------
+    lla_host : array_like, shape (3,)
+    r_wing_e : array_like, shape (W, 3)
+        Wingman ECEF positions [m].
+
+    Returns
+    -------
+    rho_hat : ndarray, shape (W,) [m]
+    H : ndarray, shape (W, 20)
+    e : ndarray, shape (W, 3)
+        Unit vectors wingman -> host, ECEF.
+    """
+    lla_host = np.ascontiguousarray(lla_host, float)
+    r_wing_e = np.ascontiguousarray(np.atleast_2d(r_wing_e), float)
+    W = r_wing_e.shape[0]
+    r_e, J = np.empty(3), np.empty((3, 3))
+    _lla_to_ecef(lla_host, r_e)
+    _jac_ecef_lla(lla_host, J)
+    rho, H, E = np.empty(W), np.empty((W, N_STATES)), np.empty((W, 3))
+    for i in range(W):
+        rho[i], E[i] = _range_row(r_e, J, r_wing_e[i], H[i])
+    return rho, H, E
+
+
+def pos_cov_ecef(lla, P):
+    """ECEF position (3,) [m] and its covariance ``J P[POS, POS] J^T`` (3, 3) [m^2]."""
+    r, c = np.empty(3), np.empty((3, 3))
+    _pos_cov_ecef(np.ascontiguousarray(lla, float), np.ascontiguousarray(P, float), r, c)
+    return r, c
