@@ -307,6 +307,38 @@ class InitConfig:
 
 
 @dataclass(frozen=True)
+class NlosConfig:
+    """NLOS detector settings (fgnav.nlos.detect; thesis sec. 5.1)."""
+
+    v_max_mps: float = _f(2.0, "bound on the relative-velocity error of the range prediction"
+                          " [m/s]", lo=0.0)
+    sigma_ins_m: float = _f(0.5, "short-term error of the INS-predicted range [m]", lo=0.0)
+    std_window: int = _f(5, "samples of the standard-deviation test", lo=3, hi=100)
+    std_factor: float = _f(4.0, "std test threshold in units of sigma_LOS", lo=0.0,
+                           lo_open=True)
+    max_hold_s: float = _f(10.0, "re-baseline a link flagged NLOS longer than this [s]",
+                           lo=0.0, lo_open=True)
+    rwgh_min_subset: int = _f(4, "smallest RWGH subset (DESIGN item 6: 4 in 3D)", lo=3, hi=10)
+    rwgh_exponent: float = _f(10.0, "improved-RWGH weight exponent p (thesis: 10)", lo=0.0,
+                              lo_open=True)
+
+
+@dataclass(frozen=True)
+class GraphSection:
+    """Factor-graph settings (fgnav.graph.solver.GraphConfig)."""
+
+    keyframe_hz: float = _f(1.0, "keyframe rate [Hz] (multiple of the GNSS rate)", lo=0.0,
+                            lo_open=True)
+    kernel_width: float = _f(0.0, "robust kernel width in sigmas (0: the kernel's default)",
+                             lo=0.0)
+    fixed_lag_s: float = _f(10.0, "fixed-lag smoother lag [s]", lo=0.0, lo_open=True)
+    factorization: str = _f("CHOLESKY", "iSAM2 factorization", choices=("CHOLESKY", "QR"))
+    relinearize_skip: int = _f(10, "iSAM2 relinearizeSkip", lo=1)
+    clock_sd_floor_s: float = _f(1e-8, "floor of the clock second-difference sigma [s]",
+                                 lo=0.0)
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete, validated scenario. Build with :func:`load_scenario` or
     :func:`scenario_from_dict`."""
@@ -322,6 +354,8 @@ class Scenario:
     gnss: GnssConfig = field(default_factory=GnssConfig)
     uwb: UwbConfig = field(default_factory=UwbConfig)
     init: InitConfig = field(default_factory=InitConfig)
+    nlos: NlosConfig = field(default_factory=NlosConfig)
+    graph: GraphSection = field(default_factory=GraphSection)
 
     @property
     def n_uavs(self) -> int:
@@ -345,6 +379,8 @@ def _section_classes():
         "gnss": GnssConfig,
         "uwb": UwbConfig,
         "init": InitConfig,
+        "nlos": NlosConfig,
+        "graph": GraphSection,
     }
 
 

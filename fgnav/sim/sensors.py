@@ -177,12 +177,25 @@ def elevations(sat_e, r_rx_e):
     return np.arcsin(np.clip(np.einsum("nsk,nk->ns", los, up), -1.0, 1.0))
 
 
-def select_visible(elev_rad, n_visible: int, mask_rad: float, key: str) -> np.ndarray:
+def _geometry_score(u_los) -> float:
+    """log det(H^T H + eps I) of pseudorange rows H = [-u^T, 1]: larger is better geometry.
+
+    The small ridge (1e-2) keeps the score finite for fewer than 4 satellites, where it then
+    rewards satellites spread in azimuth and elevation.
+    """
+    H = np.hstack([-u_los, np.ones((u_los.shape[0], 1))])
+    return float(np.linalg.slogdet(H.T @ H + 1e-2 * np.eye(4))[1])
+
+
+def select_visible(elev_rad, n_visible: int, mask_rad: float, key: str, los=None) -> np.ndarray:
     """Stable visible-set selection (documented rule).
 
-    At the first epoch take the ``n_visible`` highest satellites above the mask. At each later
-    epoch keep every selected satellite still above the mask, and replace each one that set by
-    the highest unselected satellite above the mask. The set changes only when a satellite sets.
+    At the first epoch the set is built greedily: each pick adds the satellite above the mask
+    that best improves the geometry score (log det of H^T H for rows [-u^T, 1], ridge 1e-2).
+    At each later epoch every selected satellite still above the mask is kept, and each one
+    that set is replaced by the unselected satellite above the mask that gives the best score
+    with the kept ones. The set changes only when a satellite sets. Without ``los`` the score
+    is replaced by the elevation (highest first).
 
     Parameters
     ----------
@@ -190,6 +203,8 @@ def select_visible(elev_rad, n_visible: int, mask_rad: float, key: str) -> np.nd
     n_visible : int
     key : str
         Scenario key named in the error when the sky has too few satellites.
+    los : ndarray, shape (E, S, 3), optional
+        Unit line-of-sight vectors receiver -> satellite.
 
     Returns
     -------
@@ -203,18 +218,22 @@ def select_visible(elev_rad, n_visible: int, mask_rad: float, key: str) -> np.nd
     for e in range(E):
         up = elev_rad[e] >= mask_rad
         current = [s for s in current if up[s]]
-        if len(current) < n_visible:
+        while len(current) < n_visible:
             cand = [s for s in np.argsort(-elev_rad[e]) if up[s] and s not in current]
-            need = n_visible - len(current)
-            if len(cand) < need:
+            if not cand:
                 from fgnav.scenario import ScenarioError
 
                 raise ScenarioError(
                     key,
-                    f"{n_visible} satellites requested but only {len(current) + len(cand)} are"
+                    f"{n_visible} satellites requested but only {len(current)} are"
                     f" above the elevation mask at epoch {e}; use a larger constellation",
                 )
-            current += [int(s) for s in cand[:need]]
+            if los is None:
+                best = int(cand[0])
+            else:
+                scores = [_geometry_score(los[e, current + [c]]) for c in cand]
+                best = int(cand[int(np.argmax(scores))])
+            current.append(best)
         vis[e, current] = True
     return vis
 

@@ -108,13 +108,13 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
     for u in range(U):
         r_rx = truth_ecef[u, idx_g]
         elev = sensors.elevations(sat_e, r_rx)
-        n_vis = g.host_visible if u == 0 else g.wingman_visible
-        key = "gnss.host_visible" if u == 0 else "gnss.wingman_visible"
-        vis = sensors.select_visible(elev, n_vis, g.elevation_mask_deg * DEG, key)
-        vis[outage] = False
         los = sat_e - r_rx[:, None, :]
         rng_m = np.linalg.norm(los, axis=-1)
         los /= rng_m[..., None]
+        n_vis = g.host_visible if u == 0 else g.wingman_visible
+        key = "gnss.host_visible" if u == 0 else "gnss.wingman_visible"
+        vis = sensors.select_visible(elev, n_vis, g.elevation_mask_deg * DEG, key, los)
+        vis[outage] = False
         v_rx_e = np.einsum("eij,ej->ei", geodesy.R_en_from_lla(truth_lla[u, idx_g]),
                            truth_vel[u, idx_g])
         rate = np.einsum("esk,esk->es", sat_v - v_rx_e[:, None, :], los)
