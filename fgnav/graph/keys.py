@@ -1,0 +1,54 @@
+"""Graph keys, built here and only here (``gtsam.LabeledSymbol``: type char, UAV label, index).
+
+| key | type | meaning |
+|---|---|---|
+| ``pose_key(u, k)``  | Pose3 | UAV ``u`` body pose in the tangent frame, keyframe ``k`` |
+| ``vel_key(u, k)``   | Vector3 | velocity in the tangent frame [m/s] |
+| ``bias_key(u, k)``  | imuBias.ConstantBias | IMU biases ([acc, gyro]) |
+| ``clock_key(u, k)`` | double | receiver clock bias [s] (gtsam's GNSS factors want seconds) |
+| ``point_key(u, k)`` | Point3 | wingman ``u``'s position as seen by the host-centric graph [m] |
+
+UAV labels are ``'a' + u`` (u < 26).
+"""
+
+from __future__ import annotations
+
+import gtsam
+
+__all__ = ["pose_key", "vel_key", "bias_key", "clock_key", "point_key", "describe_key",
+           "TYPE_CHARS"]
+
+TYPE_CHARS = ("x", "v", "b", "c", "l")
+_BASE = ord("a")
+
+
+def _key(c: str, uav: int, k: int) -> int:
+    if not 0 <= uav < 26:
+        raise ValueError(f"UAV index {uav} outside 0..25")
+    return gtsam.LabeledSymbol(ord(c), _BASE + uav, k).key()
+
+
+def pose_key(uav: int, k: int) -> int:
+    return _key("x", uav, k)
+
+
+def vel_key(uav: int, k: int) -> int:
+    return _key("v", uav, k)
+
+
+def bias_key(uav: int, k: int) -> int:
+    return _key("b", uav, k)
+
+
+def clock_key(uav: int, k: int) -> int:
+    return _key("c", uav, k)
+
+
+def point_key(uav: int, k: int) -> int:
+    return _key("l", uav, k)
+
+
+def describe_key(key: int) -> str:
+    """Human-readable ``x[uav 0, k 17]`` (gtsam's own formatter prints LabeledSymbols badly)."""
+    s = gtsam.LabeledSymbol(key)
+    return f"{chr(s.chr())}[uav {s.label() - _BASE}, k {s.index()}]"

@@ -1,0 +1,213 @@
+"""Frames, noise models and factor construction for the GTSAM graphs (DESIGN.md, "GTSAM 4.3
+pieces to use"). Only :mod:`fgnav.graph` imports gtsam.
+
+Tangent frame ``t``: ENU at the scenario origin, earth-fixed. A UAV pose is ``Pose3(R_tb, p_t)``
+(gtsam tangent order [rot, trans], perturbation on the right: the translation block of a pose
+covariance is resolved in the body frame). ``ecef_T_nav`` maps tangent coordinates to ECEF for
+the GNSS factors.
+
+Earth model in the IMU factors: gtsam integrates ``a = f + n_gravity - 2 w x v - w x (w x p_t)``
+when ``omegaCoriolis = w`` is set, with ``p_t`` from the tangent origin and ``n_gravity``
+constant over a factor. Each factor therefore gets
+``n_gravity = g_t(p_k) + w x (w x p_k)``: the plumb-bob normal gravity at its start keyframe
+``p_k`` resolved in the tangent frame, plus the centrifugal difference that gtsam subtracts
+back, so the two together give gravitation minus the centrifugal acceleration at ``p_k``
+exactly (Somigliana gravity, WGS84, as in the simulator).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fgnav import geodesy
+from fgnav.constants import C_M_PER_S, OMEGA_IE_RAD_PER_S
+from fgnav.rotations import quat_wxyz_to_dcm
+from fgnav.scenario import Scenario
+
+__all__ = ["TangentFrame", "imu_params", "bias_prior_sigmas", "range_noise", "KERNELS",
+           "sagnac_m", "sagnac_rate_mps", "clock_second_difference_sd_s", "doppler_sigma_mps",
+           "linear_clock_factor"]
+
+
+@dataclass(frozen=True)
+class TangentFrame:
+    """Earth-fixed ENU tangent frame at ``origin_lla`` (lat, lon [rad], h [m])."""
+
+    origin_lla: np.ndarray
+
+    @property
+    def r0_e(self) -> np.ndarray:
+        return geodesy.lla_to_ecef(self.origin_lla)
+
+    @property
+    def R_et(self) -> np.ndarray:
+        """Rotation tangent ENU -> ECEF."""
+        return geodesy.R_en_from_lla(self.origin_lla)
+
+    @property
+    def ecef_T_nav(self) -> gtsam.Pose3:
+        return gtsam.Pose3(gtsam.Rot3(self.R_et), self.r0_e)
+
+    @property
+    def omega_t(self) -> np.ndarray:
+        """Earth rate resolved in the tangent frame [rad/s]."""
+        return self.R_et.T @ np.array([0.0, 0.0, OMEGA_IE_RAD_PER_S])
+
+    def to_t(self, r_e):
+        """ECEF positions (..., 3) -> tangent coordinates [m]."""
+        return (np.asarray(r_e, dtype=float) - self.r0_e) @ self.R_et
+
+    def to_e(self, p_t):
+        """Tangent coordinates (..., 3) -> ECEF [m]."""
+        return np.asarray(p_t, dtype=float) @ self.R_et.T + self.r0_e
+
+    def R_tn(self, lla):
+        """Rotation local ENU at ``lla`` -> tangent ENU, (..., 3, 3)."""
+        return self.R_et.T @ geodesy.R_en_from_lla(lla)
+
+    def n_gravity(self, p_t) -> np.ndarray:
+        """The ``n_gravity`` of an IMU factor starting at tangent position ``p_t`` (module doc)."""
+        p_t = np.asarray(p_t, dtype=float)
+        lla = geodesy.ecef_to_lla(self.to_e(p_t))
+        g_t = self.R_tn(lla) @ geodesy.gravity_n(lla)
+        w = self.omega_t
+        return g_t + np.cross(w, np.cross(w, p_t))
+
+    def nav_state(self, lla, v_n, C_nb) -> gtsam.NavState:
+        """A NavState in the tangent frame from geodetic position, local-ENU velocity and
+        attitude body -> local ENU."""
+        R_tn = self.R_tn(lla)
+        p_t = self.to_t(geodesy.lla_to_ecef(lla))
+        return gtsam.NavState(gtsam.Rot3(R_tn @ C_nb), p_t, R_tn @ np.asarray(v_n, float))
+
+    def init_state(self, ds, uav: int) -> gtsam.NavState:
+        """The dataset's initial solution of ``uav`` (never truth) as a tangent NavState."""
+        return self.nav_state(ds.init_lla[uav], ds.init_vel_enu[uav],
+                              quat_wxyz_to_dcm(ds.init_quat_nb[uav]))
+
+
+def imu_params(s: Scenario, n_gravity, omega_t, integration_cov: float):
+    """``PreintegrationCombinedParams`` from the scenario's IMU specification.
+
+    White noises are the continuous PSDs of the simulator (ARW^2, VRW^2). gtsam's biases are
+    random walks; the first-order Gauss-Markov biases of the IMU model are given the random-walk
+    PSD ``2 sigma^2 / tau`` of the same driving noise (the Markov decay over one keyframe
+    interval, dt/tau <= 1/1800, is negligible), and the constant gyro drift rides in the prior.
+    ``integration_cov`` regularises the position integration (see GraphConfig).
+    """
+    imu = s.imu
+    p = gtsam.PreintegrationCombinedParams(np.asarray(n_gravity, dtype=float))
+    p.setGyroscopeCovariance(np.eye(3) * max(imu.gyro_arw_rpsd, 1e-12) ** 2)
+    p.setAccelerometerCovariance(np.eye(3) * max(imu.accel_vrw_rpsd, 1e-12) ** 2)
+    p.setIntegrationCovariance(np.eye(3) * integration_cov)
+    q_ba = 2.0 * imu.accel_markov_sd_m_s2**2 / imu.accel_markov_tau_s
+    q_bg = 2.0 * imu.gyro_markov_sd_rad_s**2 / imu.gyro_markov_tau_s
+    p.setBiasAccCovariance(np.eye(3) * max(q_ba, 1e-16))
+    p.setBiasOmegaCovariance(np.eye(3) * max(q_bg, 1e-24))
+    p.setOmegaCoriolis(np.asarray(omega_t, dtype=float))
+    return p
+
+
+def bias_prior_sigmas(s: Scenario) -> np.ndarray:
+    """Prior 1-sigma of ConstantBias [acc (3) m/s^2, gyro (3) rad/s]."""
+    imu = s.imu
+    sa = max(imu.accel_markov_sd_m_s2, 1e-6)
+    sg = max(math.hypot(imu.gyro_bias_sd_rad_s, imu.gyro_markov_sd_rad_s), 1e-9)
+    return np.r_[np.full(3, sa), np.full(3, sg)]
+
+
+KERNELS = {
+    # name: (constructor, default width in units of the measurement sigma)
+    "huber": (gtsam.noiseModel.mEstimator.Huber, 1.345),
+    "cauchy": (gtsam.noiseModel.mEstimator.Cauchy, 2.3849),
+    "dcs": (gtsam.noiseModel.mEstimator.DCS, 1.0),
+    "tukey": (gtsam.noiseModel.mEstimator.Tukey, 4.6851),
+    "gm": (gtsam.noiseModel.mEstimator.GemanMcClure, 1.0),
+    "acauchy": (gtsam.noiseModel.mEstimator.AsymmetricCauchy, 2.3849),
+    "atukey": (gtsam.noiseModel.mEstimator.AsymmetricTukey, 4.6851),
+}
+"""Robust kernels for UWB range factors. The asymmetric ones use ``ReweightScheme.Scalar``:
+only then are they one-sided in gtsam 4.3 (DESIGN.md); they down-weight ranges measured too
+long, the direction of NLOS errors."""
+
+
+def range_noise(sigma_m: float, kernel: str | None = None, width: float = 0.0):
+    """Noise model of one UWB range: Gaussian, or wrapped in a robust kernel."""
+    base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_m))
+    if kernel is None:
+        return base
+    ctor, default = KERNELS[kernel]
+    k = float(width) if width > 0 else default
+    if kernel.startswith("a"):
+        est = ctor(k, gtsam.noiseModel.mEstimator.Base.ReweightScheme.Scalar)
+    else:
+        est = ctor.Create(k)
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
+def sagnac_m(r_sat_e, r_rx_e):
+    """gtsam's Sagnac term w/c (x_s y_r - y_s x_r) [m] (PseudorangeFactor's geodist).
+
+    fgnav hands over satellite positions already rotated for the earth's rotation during signal
+    travel, so its pseudoranges hold no Sagnac term; the graph adds this term to the measurement
+    to cancel the one gtsam predicts. Its sensitivity to the receiver position is w |r_s| / c ~
+    6e-6 m/m, so the predicted receiver position is exact enough.
+    """
+    r_sat_e = np.asarray(r_sat_e)
+    return OMEGA_IE_RAD_PER_S / C_M_PER_S * (r_sat_e[..., 0] * r_rx_e[1]
+                                            - r_sat_e[..., 1] * r_rx_e[0])
+
+
+def sagnac_rate_mps(r_sat_e, v_sat_e, r_rx_e, v_rx_e):
+    """Time derivative of :func:`sagnac_m` [m/s] (DopplerFactor's correction)."""
+    r_sat_e, v_sat_e = np.asarray(r_sat_e), np.asarray(v_sat_e)
+    return OMEGA_IE_RAD_PER_S / C_M_PER_S * (
+        v_sat_e[..., 0] * r_rx_e[1] + r_sat_e[..., 0] * v_rx_e[1]
+        - v_sat_e[..., 1] * r_rx_e[0] - r_sat_e[..., 1] * v_rx_e[0]
+    )
+
+
+def doppler_sigma_mps(s: Scenario, dt_s: float) -> float:
+    """1-sigma of a Doppler factor [m/s].
+
+    gtsam's DopplerFactorArm models the clock drift as (b_k - b_{k-1}) / dt, the mean drift over
+    the interval, while the receiver measures the drift at t_k. For a random-walk drift of PSD
+    S_g the two differ by a variance S_g dt / 3, added to the measurement noise
+    (0.11 m/s for the TCXO default against 0.03 m/s of noise).
+    """
+    g = s.gnss
+    return math.sqrt(g.prr_sigma_mps**2 + C_M_PER_S**2 * g.clock_drift_rpsd**2 * dt_s / 3.0)
+
+
+def clock_second_difference_sd_s(s: Scenario, dt_s: float) -> float:
+    """1-sigma [s] of b_k - 2 b_{k-1} + b_{k-2} under the simulator's two-state clock.
+
+    The drift is implicit in consecutive biases (the GNSS factors have no drift key). With
+    S_f = h0/2 and S_g = 2 pi^2 h_-2: var = (2/3) S_g dt^3 + 2 S_f dt (the MA(1) correlation
+    between consecutive second differences is neglected). A floor of 1e-12 s keeps the factor
+    finite for a noise-free clock.
+    """
+    g = s.gnss
+    var = 2.0 / 3.0 * g.clock_drift_rpsd**2 * dt_s**3 + 2.0 * g.clock_bias_rpsd**2 * dt_s
+    return max(math.sqrt(var), 1e-12)
+
+
+def linear_clock_factor(keys, coeffs, sd: float):
+    """A linear factor sum_i coeffs[i] x_i ~ N(0, sd^2) on double keys, in C++.
+
+    ``LinearContainerFactor`` over a ``JacobianFactor`` linearised at x = 0: the model is linear,
+    so the linearisation point does not matter and no Python callback runs in the solver.
+    """
+    lin = gtsam.Values()
+    for k in keys:
+        lin.insert(k, 0.0)
+    model = gtsam.noiseModel.Diagonal.Sigmas(np.array([sd]))
+    args = []
+    for k, c in zip(keys, coeffs, strict=True):
+        args += [k, np.array([[float(c)]])]
+    jf = gtsam.JacobianFactor(*args, np.zeros(1), model)
+    return gtsam.LinearContainerFactor(jf, lin)

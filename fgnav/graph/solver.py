@@ -1,0 +1,621 @@
+"""GTSAM factor graphs of the swarm, solved incrementally (iSAM2, fixed-lag) and in batch (LM,
+GNC). See :func:`run_graph`.
+
+Graph per UAV u (keyframes k at ``GraphConfig.keyframe_hz``, GNSS epochs on keyframes):
+
+* ``CombinedImuFactor`` x(u,k-1), v, b -> x(u,k), v, b from the 100 Hz IMU (:mod:`.model`);
+* per tracked satellite ``PseudorangeFactorArm`` on x(u,k), c(u,k) and ``DopplerFactorArm`` on
+  x(u,k), v(u,k), c(u,k-1), c(u,k) (pseudorange rate in m/s: wavelength -1), with
+  ``ecef_T_nav``;
+* clock: a prior on c(u,0), a first-difference prior (drift) on c(u,0), c(u,1), and linear
+  second-difference factors b_k - 2 b_{k-1} + b_{k-2} (the two-state clock with the drift
+  implicit; :func:`.model.clock_second_difference_sd_s`);
+* initial priors from the dataset's initial solution and the scenario's ``init`` sigmas.
+
+Cooperation:
+
+* ``host`` (thesis-equivalent): at each keyframe, for each wingman with a usable range, a
+  ``Point3`` l(i,k) with a ``PriorFactorPoint3`` from the wingman's own causal solution (mean,
+  covariance) and ``RangeFactor3D`` x(0,k) -> l(i,k). Marginalising the point adds
+  e^T P_i e to the range variance: thesis sec. 4.3 without hand-written inflation;
+* ``swarm``: every UAV in one graph, ``RangeFactorPose3`` x(0,k) -> x(i,k).
+
+UWB epochs between keyframes (rule): every UWB sample j in (t_{k-1}, t_k] becomes its own range
+factor at keyframe k, its range moved to t_k by the predicted change of the distance,
+``r_j + (d_hat(t_k) - d_hat(t_j))``, with ``d_hat`` from the IMU prediction of the host (and of
+the wingman in the swarm graph, or its shared solution in the host graph). So the NLOS handling
+(robust kernels included) still acts on every UWB sample.
+
+Failures: an ``IndeterminantLinearSystemException`` (a ``RuntimeError`` in Python) or a
+diverging update (position jump > ``max_jump_m`` from the IMU prediction) is recorded with its
+time and keys, and iSAM2 is rebuilt from the full graph with QR factorisation; if that fails
+too the keyframe's GNSS and UWB factors are dropped and the rebuild retried; a third failure
+raises :class:`GraphFailure` (the pipeline layer records it). ``Solution.info["failures"]``
+lists every event.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from fgnav.dataset import Dataset
+from fgnav.graph import keys as K
+from fgnav.graph import model
+from fgnav.solution import Solution
+
+__all__ = ["GraphConfig", "GraphFailure", "GraphRun", "run_graph"]
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Settings of the graph estimators.
+
+    Attributes
+    ----------
+    keyframe_hz : float
+        Keyframe rate [Hz]; a multiple of the GNSS rate and a divisor of the UWB rate.
+    solver : str
+        ``"isam2"`` (full history), ``"fixedlag"`` (``IncrementalFixedLagSmoother``) or
+        ``"batch"`` (iSAM2 causal pass, then LM or GNC over everything).
+    batch_optimizer : str
+        ``"lm"`` or ``"gnc"`` (``GncLMOptimizer``; UWB factors Gaussian, the others known
+        inliers).
+    fixed_lag_s : float
+        Lag of the fixed-lag smoother [s].
+    factorization : str
+        ``"CHOLESKY"`` (fast) or ``"QR"``; failures are retried with QR anyway.
+    relinearize_skip, relinearize_threshold, wildfire : iSAM2 settings.
+    integration_cov : float
+        Preintegration's integration covariance [m^2/s]: 1e-6 regularises long IMU chains
+        (below 1e-7 Cholesky reported indeterminant systems on GNSS-only chains, measured).
+    kernel, kernel_width : str or None, float
+        Robust kernel of the UWB range factors (:data:`.model.KERNELS`); width in sigmas,
+        0 = the kernel's default.
+    use_doppler : bool
+    max_jump_m : float
+        An update that moves the newest position more than this from its IMU prediction is
+        treated as diverging.
+    covariance : bool
+        Read each keyframe's position covariance (``marginalCovariance`` of the newest pose).
+    clock_sd_floor_s : float
+        Floor of the clock second-difference sigma [s]. The clock model's own sigma (6.8e-10 s,
+        0.2 m, for the default TCXO) next to the pseudoranges' c / sigma = 1e8 s^-1 Jacobians
+        spans more than 1e16 in information and Cholesky reports an indeterminant system
+        (measured at the third keyframe). 1e-8 s (3 m) removes every failure at no measured
+        cost in RMSE (300 s runs on 8, 3 and 1 host satellites: within 2 mm of QR with the
+        exact sigma, which costs 1.6-2.5x more per update). 0 with factorization "QR" keeps
+        the exact model.
+    wingman_error_tau_s : float
+        Correlation time [s] of the wingmen's solution errors in the host-centric graph (see
+        ``_Builder._wingman_point``); 0 = the thesis' independent priors.
+    """
+
+    keyframe_hz: float = 1.0
+    solver: str = "isam2"
+    batch_optimizer: str = "lm"
+    fixed_lag_s: float = 10.0
+    factorization: str = "CHOLESKY"
+    relinearize_skip: int = 10
+    relinearize_threshold: float = 0.1
+    wildfire: float = 1e-3
+    integration_cov: float = 1e-6
+    kernel: str | None = None
+    kernel_width: float = 0.0
+    use_doppler: bool = True
+    max_jump_m: float = 500.0
+    covariance: bool = True
+    clock_sd_floor_s: float = 1e-8
+    wingman_error_tau_s: float = 60.0
+
+
+class GraphFailure(RuntimeError):
+    """The graph could not be solved even after the documented recovery steps."""
+
+
+@dataclass
+class GraphRun:
+    """Outputs of :func:`run_graph`."""
+
+    causal: list[Solution]
+    smoothed: list[Solution] | None
+    info: dict = field(default_factory=dict)
+
+
+def _key_from_message(msg: str) -> str:
+    m = re.search(r"near variable\s+(\d+)", msg)
+    if not m:
+        return "?"
+    try:
+        return K.describe_key(int(m.group(1)))
+    except Exception:  # noqa: BLE001 - a key we cannot decode is still reported raw
+        return m.group(1)
+
+
+class _Builder:
+    """Incremental construction and solution of the graph (one object per run)."""
+
+    def __init__(self, ds: Dataset, cfg: GraphConfig, mode: str, uavs: list[int],
+                 wingmen: list[Solution] | None, ranges, extra_var):
+        self.ds, self.cfg, self.mode, self.uavs = ds, cfg, mode, uavs
+        self.s = ds.scenario
+        self.frame = model.TangentFrame(np.asarray(ds.origin_lla, dtype=float))
+        self.ecef_T_nav = self.frame.ecef_T_nav
+        self.omega_t = self.frame.omega_t
+        self.wingmen = wingmen
+        self.ranges = ranges
+        self.extra_var = extra_var
+        imu_rate = 1.0 / ds.dt_imu
+        step = imu_rate / cfg.keyframe_hz
+        if abs(step - round(step)) > 1e-9:
+            raise ValueError(f"IMU rate {imu_rate:g} Hz is not a multiple of keyframe_hz")
+        self.kf_idx = np.arange(0, ds.t_imu.size, int(round(step)))
+        self.kf_dt = float(round(step)) * ds.dt_imu
+        gnss_at = {int(i): e for e, i in enumerate(ds.gnss_imu_index)}
+        self.kf_gnss = [gnss_at.get(int(i)) for i in self.kf_idx]
+        if any(g is None for g in self.kf_gnss[:: max(1, int(round(cfg.keyframe_hz
+                                                                 / self.s.gnss.rate_hz)))]):
+            raise ValueError("keyframe_hz must be a multiple of the GNSS rate")
+        # UWB epochs assigned to keyframes: (t_{k-1}, t_k].
+        self.kf_uwb = np.searchsorted(self.kf_idx, ds.uwb_imu_index, side="left")
+        self.sigma_pr = self.s.gnss.pr_sigma_m
+        self.sigma_dop = model.doppler_sigma_mps(self.s, self.kf_dt)
+        self.sigma_uwb = self.s.uwb.sigma_m
+        self.pr_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_pr, 1e-3))
+        self.dop_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_dop, 1e-4))
+        self.clk2_sd = max(model.clock_second_difference_sd_s(self.s, self.kf_dt),
+                           cfg.clock_sd_floor_s)
+        self.lever = np.zeros(3)
+        self.zero3 = np.zeros(3)
+        self.factors_by_kf: list[list] = []
+        self.values = gtsam.Values()  # every value ever inserted (latest estimates on rebuild)
+        self.failures: list[dict] = []
+        self.est = {}  # uav -> (pose, vel, bias, clk, clk_prev)
+        self.solver = None
+        self.n_factors = 0
+        self.t_update = []
+        self.timestamps = {}
+        self.last_point = {}  # wingman uav -> (keyframe, shared position) of its last point
+
+    # -- solver --------------------------------------------------------------------------------
+    def _params(self, factorization=None):
+        p = gtsam.ISAM2Params()
+        p.relinearizeSkip = self.cfg.relinearize_skip
+        p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        p.setFactorization(factorization or self.cfg.factorization)
+        p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(self.cfg.wildfire))
+        return p
+
+    def _new_solver(self, factorization=None):
+        if self.cfg.solver == "fixedlag":
+            return gtsam.IncrementalFixedLagSmoother(self.cfg.fixed_lag_s,
+                                                     self._params(factorization))
+        return gtsam.ISAM2(self._params(factorization))
+
+    def _update(self, graph, values, stamps):
+        if self.cfg.solver == "fixedlag":
+            self.solver.update(graph, values, stamps)
+        else:
+            self.solver.update(graph, values)
+
+    def _estimate(self, getter: str, key):
+        return getattr(self.solver, getter)(key)
+
+    def _rebuild(self, k: int, drop_measurements: bool):
+        """A fresh QR solver fed with the whole history (fixed-lag: the lag window)."""
+        self.solver = self._new_solver("QR")
+        graph = gtsam.NonlinearFactorGraph()
+        t_min = self.ds.t_imu[self.kf_idx[k]] - (self.cfg.fixed_lag_s if self.cfg.solver
+                                                 == "fixedlag" else np.inf)
+        stamps = {}
+        for kk, fl in enumerate(self.factors_by_kf):
+            t_kk = self.ds.t_imu[self.kf_idx[kk]]
+            if t_kk < t_min - self.kf_dt:
+                continue
+            for f, kind in fl:
+                if drop_measurements and kk == k and kind in ("gnss", "uwb"):
+                    continue
+                graph.add(f)
+        keys = graph.keyVector()
+        vals = _subset_values(self.values, keys)
+        if self.cfg.solver == "fixedlag":
+            stamps = {key: self.timestamps[key] for key in keys if key in self.timestamps}
+        self._update(graph, vals, stamps)
+
+    # -- construction ----------------------------------------------------------------------
+    def run(self) -> GraphRun:
+        ds = self.ds
+        U = len(self.uavs)
+        nk = self.kf_idx.size
+        out_pos = np.full((U, nk, 3), np.nan)
+        out_vel = np.full((U, nk, 3), np.nan)
+        out_cov = np.full((U, nk, 3, 3), np.nan)
+        self.solver = self._new_solver()
+        t_start = time.perf_counter()
+        for k in range(nk):
+            graph, vals, kinds, pred = self._build_keyframe(k)
+            stamps = {}
+            if self.cfg.solver == "fixedlag":
+                tk = float(ds.t_imu[self.kf_idx[k]])
+                for key in vals.keys():
+                    stamps[key] = tk
+                    self.timestamps[key] = tk
+            self.factors_by_kf.append(list(zip([graph.at(i) for i in range(graph.size())],
+                                               kinds, strict=True)))
+            self.values.insert(vals)
+            t0 = time.perf_counter()
+            self._solve_keyframe(k, graph, vals, stamps, pred)
+            self.t_update.append(time.perf_counter() - t0)
+            for j, u in enumerate(self.uavs):
+                pose = self._estimate("calculateEstimatePose3", K.pose_key(u, k))
+                vel = self._estimate("calculateEstimateVector", K.vel_key(u, k))
+                bias = self._estimate("calculateEstimateConstantBias", K.bias_key(u, k))
+                clk = self._estimate("calculateEstimateDouble", K.clock_key(u, k))
+                self.est[u] = (pose, vel, bias, clk)
+                out_pos[j, k] = pose.translation()
+                out_vel[j, k] = vel
+                if self.cfg.covariance:
+                    try:
+                        P = self.solver.marginalCovariance(K.pose_key(u, k))
+                        R = pose.rotation().matrix()
+                        out_cov[j, k] = R @ P[3:, 3:] @ R.T
+                    except RuntimeError:
+                        pass
+        runtime = time.perf_counter() - t_start
+        t_kf = ds.t_imu[self.kf_idx]
+        causal = [self._solution(u, t_kf, out_pos[j], out_vel[j], out_cov[j], "causal")
+                  for j, u in enumerate(self.uavs)]
+        info = {
+            "keyframes": int(nk),
+            "factors": int(self.n_factors),
+            "runtime_s": runtime,
+            "update_ms_mean": 1e3 * float(np.mean(self.t_update)),
+            "update_ms_p95": 1e3 * float(np.percentile(self.t_update, 95)),
+            "failures": self.failures,
+        }
+        smoothed = None
+        if self.cfg.solver in ("isam2", "batch"):
+            smoothed = self._smoothed(t_kf)
+        for s in causal + (smoothed or []):
+            s.info.update(info)
+        return GraphRun(causal=causal, smoothed=smoothed, info=info)
+
+    def _solution(self, u, t, pos_t, vel_t, cov_t, mode):
+        R_et = self.frame.R_et
+        ecef = self.frame.to_e(pos_t)
+        cov_e = R_et @ cov_t @ R_et.T
+        from fgnav import geodesy
+
+        lla = geodesy.ecef_to_lla(ecef)
+        R_nt = np.swapaxes(self.frame.R_tn(lla), -1, -2)
+        vel_n = np.einsum("nij,nj->ni", R_nt, vel_t)
+        return Solution(t=t.copy(), ecef=ecef, cov_ecef=cov_e, vel_enu=vel_n, uav=u, mode=mode,
+                        info={})
+
+    def _smoothed(self, t_kf):
+        nk = t_kf.size
+        if self.cfg.solver == "isam2":
+            est = self.solver.calculateEstimate()
+        else:
+            est = self._batch()
+        sols = []
+        for u in self.uavs:
+            pos = np.array([est.atPose3(K.pose_key(u, k)).translation() for k in range(nk)])
+            vel = np.array([est.atVector(K.vel_key(u, k)) for k in range(nk)])
+            cov = np.full((nk, 3, 3), np.nan)  # smoothed marginals are not computed (cost)
+            sols.append(self._solution(u, t_kf, pos, vel, cov, "smoothed"))
+        return sols
+
+    def _batch(self):
+        graph = gtsam.NonlinearFactorGraph()
+        inliers = []
+        for fl in self.factors_by_kf:
+            for f, kind in fl:
+                if kind != "uwb":
+                    inliers.append(graph.size())
+                graph.add(f)
+        init = self.solver.calculateEstimate()
+        t0 = time.perf_counter()
+        if self.cfg.batch_optimizer == "gnc":
+            lm = gtsam.LevenbergMarquardtParams()
+            lm.setMaxIterations(20)
+            gp = gtsam.GncLMParams(lm)
+            gp.setKnownInliers(inliers)
+            gp.setMaxIterations(20)
+            opt = gtsam.GncLMOptimizer(graph, init, gp)
+            result = opt.optimize()
+        else:
+            lm = gtsam.LevenbergMarquardtParams()
+            lm.setMaxIterations(30)
+            lm.setLinearSolverType("MULTIFRONTAL_CHOLESKY")
+            result = gtsam.LevenbergMarquardtOptimizer(graph, init, lm).optimize()
+        self.batch_runtime_s = time.perf_counter() - t0
+        return result
+
+    def _solve_keyframe(self, k, graph, vals, stamps, pred):
+        tk = float(self.ds.t_imu[self.kf_idx[k]])
+        try:
+            self._update(graph, vals, stamps)
+            jump = self._jump(k, pred)
+            if jump > self.cfg.max_jump_m:
+                raise _Diverged(f"position moved {jump:.1f} m from its IMU prediction")
+            return
+        except (RuntimeError, _Diverged) as exc:
+            kind = "diverged" if isinstance(exc, _Diverged) else "indeterminant"
+            self.failures.append({"t_s": tk, "kind": kind, "key": _key_from_message(str(exc)),
+                                  "message": " ".join(str(exc).split())[:300],
+                                  "recovery": "rebuild with QR"})
+        for drop in (False, True):
+            try:
+                self._rebuild(k, drop_measurements=drop)
+                if self._jump(k, pred) <= self.cfg.max_jump_m or drop:
+                    if drop:
+                        self.failures[-1]["recovery"] = "rebuild with QR without this" \
+                                                        " keyframe's GNSS/UWB factors"
+                    return
+            except RuntimeError as exc:
+                self.failures.append({"t_s": tk, "kind": "rebuild failed",
+                                      "key": _key_from_message(str(exc)),
+                                      "message": " ".join(str(exc).split())[:300]})
+        raise GraphFailure(f"graph unsolvable at t = {tk:.1f} s after recovery: "
+                           f"{self.failures[-1]['message']}")
+
+    def _jump(self, k, pred) -> float:
+        worst = 0.0
+        for u in self.uavs:
+            p = self._estimate("calculateEstimatePose3", K.pose_key(u, k)).translation()
+            worst = max(worst, float(np.linalg.norm(p - pred[u].position())))
+        return worst
+
+    def _build_keyframe(self, k):
+        ds, cfg, s = self.ds, self.cfg, self.s
+        graph = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        kinds = []
+
+        def add(f, kind):
+            graph.add(f)
+            kinds.append(kind)
+
+        ik = int(self.kf_idx[k])
+        pred = {}
+        host_track = {}  # uav -> {imu index: predicted tangent position}
+        uwb_here = np.flatnonzero(self.kf_uwb == k)
+        uwb_idx = set(int(ds.uwb_imu_index[j]) for j in uwb_here)
+        for u in self.uavs:
+            xk, vk, bk, ck = (K.pose_key(u, k), K.vel_key(u, k), K.bias_key(u, k),
+                              K.clock_key(u, k))
+            if k == 0:
+                st = self.frame.init_state(ds, u)
+                pred[u] = st
+                add(gtsam.PriorFactorPose3(xk, st.pose(), self._pose_prior_noise(st)), "prior")
+                add(gtsam.PriorFactorVector(vk, st.velocity(), gtsam.noiseModel.Isotropic.Sigma(
+                    3, max(s.init.vel_sd_mps, 1e-4))), "prior")
+                add(gtsam.PriorFactorConstantBias(bk, gtsam.imuBias.ConstantBias(),
+                                                  gtsam.noiseModel.Diagonal.Sigmas(
+                                                      model.bias_prior_sigmas(s))), "prior")
+                add(gtsam.PriorFactorDouble(ck, float(ds.init_clock_bias_s[u]),
+                                            gtsam.noiseModel.Isotropic.Sigma(
+                                                1, max(s.gnss.clock_bias_init_sd_s, 1e-12))),
+                    "prior")
+                vals.insert(xk, st.pose())
+                vals.insert(vk, st.velocity())
+                vals.insert(bk, gtsam.imuBias.ConstantBias())
+                vals.insert(ck, float(ds.init_clock_bias_s[u]))
+                host_track[u] = {ik: st.position()}
+            else:
+                pose, vel, bias, clk = self.est[u]
+                st0 = gtsam.NavState(pose, vel)
+                params = model.imu_params(s, self.frame.n_gravity(pose.translation()),
+                                          self.omega_t, cfg.integration_cov)
+                pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+                i0 = int(self.kf_idx[k - 1])
+                g, a = ds.imu_gyro[u], ds.imu_accel[u]
+                dt = ds.dt_imu
+                track = {}
+                for i in range(i0, ik):
+                    pim.integrateMeasurement(a[i], g[i], dt)
+                    if (i + 1) in uwb_idx and (i + 1) != ik:
+                        track[i + 1] = pim.predict(st0, bias).position()
+                nxt = pim.predict(st0, bias)
+                track[ik] = nxt.position()
+                host_track[u] = track
+                pred[u] = nxt
+                add(gtsam.CombinedImuFactor(K.pose_key(u, k - 1), K.vel_key(u, k - 1), xk, vk,
+                                            K.bias_key(u, k - 1), bk, pim), "imu")
+                ck1 = K.clock_key(u, k - 1)
+                if k == 1:
+                    add(model.linear_clock_factor(
+                        [ck1, ck], [-1.0, 1.0],
+                        max(s.gnss.clock_drift_init_sd, 1e-12) * self.kf_dt), "clock")
+                    clk_pred = clk
+                else:
+                    ck2 = K.clock_key(u, k - 2)
+                    add(model.linear_clock_factor([ck2, ck1, ck], [1.0, -2.0, 1.0],
+                                                  self.clk2_sd), "clock")
+                    clk_pred = 2 * clk - self.est_prev_clk.get(u, clk)
+                vals.insert(xk, nxt.pose())
+                vals.insert(vk, nxt.velocity())
+                vals.insert(bk, bias)
+                vals.insert(ck, float(clk_pred))
+            self._gnss_factors(u, k, pred[u], add)
+        if k > 0:
+            self.est_prev_clk = {u: self.est[u][3] for u in self.uavs}
+        else:
+            self.est_prev_clk = {}
+        self._uwb_factors(k, uwb_here, host_track, pred, add, vals)
+        self.n_factors += graph.size()
+        return graph, vals, kinds, pred
+
+    def _wingman_point(self, w_uav, k, p_w_t, cov_e, add, vals):
+        """The wingman's position variable l(w, k) with its factors (host-centric graph).
+
+        ``wingman_error_tau_s = 0`` (the thesis' sec. 4.3): an independent prior N(p_w, P_w)
+        at every keyframe. ``> 0`` (default, as the EKF's consider states): the wingman's
+        solution error e_k = l_k - p_w,k is first-order Gauss-Markov, e_k = phi e_{k-1} + w,
+        phi = exp(-dt / tau), var(w) = (1 - phi^2) P_k, written as the linear factor
+        l_k - phi l_{k-1} = p_w,k - phi p_w,k-1 + w, with a prior N(p_w, P_w) at the start of
+        each chain. Repeated keyframes then cannot count the same slowly varying wingman
+        error as fresh information.
+        """
+        lk = K.point_key(w_uav, k)
+        cov_t = self.frame.R_et.T @ cov_e @ self.frame.R_et + np.eye(3) * 1e-8
+        tau = self.cfg.wingman_error_tau_s
+        prev = self.last_point.get(w_uav)
+        if tau > 0 and prev is not None and prev[0] == k - 1:
+            phi = float(np.exp(-self.kf_dt / tau))
+            lk1, p_prev = K.point_key(w_uav, k - 1), prev[1]
+            L = np.linalg.cholesky(np.linalg.inv((1.0 - phi**2) * cov_t))
+            lin = gtsam.Values()
+            lin.insert(lk1, np.zeros(3))
+            lin.insert(lk, np.zeros(3))
+            # Whitened by hand (unit noise): L^T (l_k - phi l_{k-1} - (p_k - phi p_{k-1})).
+            A1, A2 = -phi * L.T, L.T
+            b = L.T @ (p_w_t - phi * p_prev)
+            jf = gtsam.JacobianFactor(lk1, A1, lk, A2, b,
+                                      gtsam.noiseModel.Unit.Create(3))
+            add(gtsam.LinearContainerFactor(jf, lin), "wingman")
+        else:
+            add(gtsam.PriorFactorPoint3(lk, p_w_t, gtsam.noiseModel.Gaussian.Covariance(cov_t)),
+                "wingman")
+        vals.insert(lk, p_w_t)
+        self.last_point[w_uav] = (k, p_w_t)
+        return lk
+
+    def _pose_prior_noise(self, st):
+        s = self.s
+        sd_t = np.array(s.init.att_sd_rad)  # ENU tilt sigmas, resolved in the tangent frame
+        R_bt = st.attitude().matrix().T
+        cov_rot = R_bt @ np.diag(np.maximum(sd_t, 1e-6) ** 2) @ R_bt.T
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = cov_rot
+        cov[3:, 3:] = np.eye(3) * max(s.init.pos_sd_m, 1e-3) ** 2
+        return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+    def _gnss_factors(self, u, k, st, add):
+        e = self.kf_gnss[k]
+        if e is None:
+            return
+        ds = self.ds
+        pr = ds.gnss_pr[u, e]
+        vis = np.flatnonzero(np.isfinite(pr))
+        if vis.size == 0:
+            return
+        r_rx = self.frame.to_e(st.position())
+        v_rx = self.frame.R_et @ st.velocity()
+        sat = ds.gnss_sat_ecef[e]
+        satv = ds.gnss_sat_vel_ecef[e]
+        prr = ds.gnss_prr[u, e]
+        xk, ck = K.pose_key(u, k), K.clock_key(u, k)
+        for si in vis:
+            meas = float(pr[si] + model.sagnac_m(sat[si], r_rx))
+            add(gtsam.PseudorangeFactorArm(xk, ck, meas, sat[si], self.lever, self.ecef_T_nav,
+                                           0.0, self.pr_noise), "gnss")
+            if self.cfg.use_doppler and k > 0 and np.isfinite(prr[si]):
+                rate = float(prr[si] + model.sagnac_rate_mps(sat[si], satv[si], r_rx, v_rx))
+                add(gtsam.DopplerFactorArm(xk, K.vel_key(u, k), K.clock_key(u, k - 1), ck, rate,
+                                           -1.0, sat[si], satv[si], r_rx, self.lever,
+                                           self.ecef_T_nav, self.zero3, self.kf_dt, 0.0,
+                                           self.dop_noise), "gnss")
+
+    def _uwb_factors(self, k, uwb_here, track, pred, add, vals):
+        if self.ranges is None or uwb_here.size == 0:
+            return
+        ds = self.ds
+        ik = int(self.kf_idx[k])
+        W = ds.n_wingmen
+        cfg = self.cfg
+        for i in range(W):
+            w_uav = i + 1
+            r = self.ranges[i, uwb_here]
+            ok = np.isfinite(r)
+            if not ok.any():
+                self.last_point.pop(w_uav, None)  # the error chain restarts at the next use
+                continue
+            if self.mode == "host":
+                sol = self.wingmen[i]
+                m_k = int(np.searchsorted(ds.uwb_imu_index, ik))
+                if m_k >= ds.t_uwb.size or ds.uwb_imu_index[m_k] != ik:
+                    continue  # no shared wingman solution at this keyframe
+                p_w_k = self.frame.to_t(sol.ecef[m_k])
+                other_key = self._wingman_point(w_uav, k, p_w_k, sol.cov_ecef[m_k], add, vals)
+
+                def wing_pos(m, sol=sol):
+                    return self.frame.to_t(sol.ecef[m])
+            else:
+                other_key = K.pose_key(w_uav, k)
+                p_w_k = pred[w_uav].position()
+
+                def wing_pos(m, w_uav=w_uav):
+                    return track[w_uav][int(ds.uwb_imu_index[m])]
+            p_h_k = pred[0].position()
+            d_k = float(np.linalg.norm(p_h_k - p_w_k))
+            for jj in np.flatnonzero(ok):
+                m = int(uwb_here[jj])
+                im = int(ds.uwb_imu_index[m])
+                p_h = track[0].get(im, p_h_k)
+                d_j = float(np.linalg.norm(p_h - wing_pos(m)))
+                r_c = float(r[jj]) + (d_k - d_j)
+                var = self.sigma_uwb**2 + (0.0 if self.extra_var is None
+                                           else float(self.extra_var[i, m]))
+                noise = model.range_noise(max(np.sqrt(var), 1e-3), cfg.kernel, cfg.kernel_width)
+                if self.mode == "host":
+                    add(gtsam.RangeFactor3D(K.pose_key(0, k), other_key, r_c, noise), "uwb")
+                else:
+                    add(gtsam.RangeFactorPose3(K.pose_key(0, k), other_key, r_c, noise), "uwb")
+
+
+class _Diverged(Exception):
+    pass
+
+
+def _subset_values(values: gtsam.Values, keys) -> gtsam.Values:
+    """The values of ``keys`` (Values has no generic per-key copy in Python: filter a copy)."""
+    full = gtsam.Values(values)
+    keep = set(int(k) for k in keys)
+    all_keys = full.keys()
+    for key in all_keys:
+        if int(key) not in keep:
+            full.erase(key)
+    return full
+
+
+def run_graph(ds: Dataset, cfg: GraphConfig, mode: str, *, wingmen: list[Solution] | None = None,
+              ranges=None, extra_var=None) -> GraphRun:
+    """Build and solve the graph of ``mode`` (``"host"`` or ``"swarm"``) on ``ds``.
+
+    Parameters
+    ----------
+    ds : Dataset
+    cfg : GraphConfig
+    mode : str
+        ``"host"``: host only, wingmen as Point3 with priors from ``wingmen`` (thesis-
+        equivalent); ``"swarm"``: all UAVs jointly, pose-to-pose ranges.
+    wingmen : list of Solution
+        Causal wingman solutions at ``ds.t_uwb`` (host mode).
+    ranges : ndarray (W, M), optional
+        Ranges to use (NaN = drop), e.g. cleaned by an NLOS method; None = no UWB.
+    extra_var : ndarray (W, M), optional
+        Variance added to each range's sigma_UWB^2 [m^2].
+
+    Returns
+    -------
+    GraphRun
+        ``causal``: one Solution per UAV in the graph (estimate of keyframe k read right after
+        the update at k); ``smoothed``: the final iSAM2 estimate (isam2) or the batch optimum
+        (batch), None for fixed-lag.
+    """
+    if mode not in ("host", "swarm"):
+        raise ValueError(f"mode must be 'host' or 'swarm', got {mode!r}")
+    if mode == "host" and ranges is not None and wingmen is None:
+        raise ValueError("the host-centric graph needs the wingmen's solutions")
+    uavs = [0] if mode == "host" else list(range(ds.n_uavs))
+    b = _Builder(ds, cfg, mode, uavs, wingmen, ranges, extra_var)
+    run = b.run()
+    if cfg.solver == "batch":
+        run.info["batch_runtime_s"] = getattr(b, "batch_runtime_s", float("nan"))
+    return run
