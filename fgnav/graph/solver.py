@@ -179,6 +179,7 @@ class _Builder:
         self.n_factors = 0
         self.t_update = []
         self.timestamps = {}
+        self._noise_cache = {}
         self.last_point = {}  # wingman uav -> (keyframe, shared position) of its last point
 
     # -- solver --------------------------------------------------------------------------------
@@ -451,6 +452,17 @@ class _Builder:
         self.n_factors += graph.size()
         return graph, vals, kinds, pred
 
+    def _range_noise(self, var: float):
+        """Range noise model for a variance, cached (most ranges share sigma_UWB^2)."""
+        key = round(var, 12)
+        nm = self._noise_cache.get(key)
+        if nm is None:
+            nm = model.range_noise(max(np.sqrt(var), 1e-3), self.cfg.kernel,
+                                   self.cfg.kernel_width)
+            if len(self._noise_cache) < 4096:
+                self._noise_cache[key] = nm
+        return nm
+
     def _wingman_point(self, w_uav, k, p_w_t, cov_e, add, vals):
         """The wingman's position variable l(w, k) with its factors (host-centric graph).
 
@@ -562,7 +574,7 @@ class _Builder:
                 r_c = float(r[jj]) + (d_k - d_j)
                 var = self.sigma_uwb**2 + (0.0 if self.extra_var is None
                                            else float(self.extra_var[i, m]))
-                noise = model.range_noise(max(np.sqrt(var), 1e-3), cfg.kernel, cfg.kernel_width)
+                noise = self._range_noise(var)
                 if self.mode == "host":
                     add(gtsam.RangeFactor3D(K.pose_key(0, k), other_key, r_c, noise), "uwb")
                 else:

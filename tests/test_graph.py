@@ -1,0 +1,183 @@
+"""GTSAM graphs: factors vs the simulator at truth, noise-free exactness, outages, agreement with
+the EKF, failure recovery, robust-kernel direction, and the regression pin against the EKF."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from fgnav import geodesy
+from fgnav.constants import C_M_PER_S
+from fgnav.ekf import EkfConfig, run_cooperative, run_wingmen
+from fgnav.graph import keys as K
+from fgnav.graph import model
+from fgnav.graph.solver import GraphConfig, run_graph
+from fgnav.metrics import position_metrics
+from fgnav.pipelines import RunContext, get
+from fgnav.rotations import quat_wxyz_to_dcm
+from fgnav.scenario import load_scenario
+from fgnav.sim import simulate
+
+NOISE_FREE = [
+    "imu.noise_free=true", "gnss.pr_sigma_m=0", "gnss.prr_sigma_mps=0", "init.pos_sd_m=0",
+    "init.vel_sd_mps=0", "init.att_sd_deg=[0, 0, 0]", "gnss.clock_h0=0", "gnss.clock_h_2=0",
+    "uwb.sigma_m=0", "uwb.nlos_links=0", "uwb.clock_drift_ratio=0",
+]
+
+
+@pytest.fixture(scope="module")
+def noise_free_ds():
+    return simulate(load_scenario("quick", NOISE_FREE, duration_s=40.0))
+
+
+def _truth_state(ds, frame, u, i):
+    C = quat_wxyz_to_dcm(ds.truth_quat_nb[u, i])
+    return frame.nav_state(ds.truth_lla[u, i], ds.truth_vel_enu[u, i], C)
+
+
+def test_factor_residuals_vanish_at_truth(noise_free_ds):
+    """Simulator and gtsam factors agree: residuals at the true state are ~0."""
+    ds = noise_free_ds
+    s = ds.scenario
+    frame = model.TangentFrame(ds.origin_lla)
+    u, e = 0, 10
+    i = int(ds.gnss_imu_index[e])
+    st = _truth_state(ds, frame, u, i)
+    st0 = _truth_state(ds, frame, u, int(ds.gnss_imu_index[e - 1]))
+    vals = gtsam.Values()
+    vals.insert(K.pose_key(u, 1), st.pose())
+    vals.insert(K.vel_key(u, 1), st.velocity())
+    vals.insert(K.pose_key(u, 0), st0.pose())
+    vals.insert(K.vel_key(u, 0), st0.velocity())
+    vals.insert(K.clock_key(u, 1), float(ds.truth_clock_bias_s[u, e]))
+    vals.insert(K.clock_key(u, 0), float(ds.truth_clock_bias_s[u, e - 1]))
+    vals.insert(K.bias_key(u, 0), gtsam.imuBias.ConstantBias())
+    vals.insert(K.bias_key(u, 1), gtsam.imuBias.ConstantBias())
+    r_rx = ds.truth_ecef[u, i]
+    v_rx = geodesy.R_en_from_lla(ds.truth_lla[u, i]) @ ds.truth_vel_enu[u, i]
+    nm = gtsam.noiseModel.Isotropic.Sigma(1, 1.0)
+    vis = np.flatnonzero(np.isfinite(ds.gnss_pr[u, e]))
+    assert vis.size == 8
+    for si in vis:
+        sat, satv = ds.gnss_sat_ecef[e, si], ds.gnss_sat_vel_ecef[e, si]
+        pr = ds.gnss_pr[u, e, si] + model.sagnac_m(sat, r_rx)
+        f = gtsam.PseudorangeFactorArm(K.pose_key(u, 1), K.clock_key(u, 1), pr, sat, np.zeros(3),
+                                       frame.ecef_T_nav, 0.0, nm)
+        assert abs(f.unwhitenedError(vals)[0]) < 1e-4  # 0.1 mm
+        rate = ds.gnss_prr[u, e, si] + model.sagnac_rate_mps(sat, satv, r_rx, v_rx)
+        fd = gtsam.DopplerFactorArm(K.pose_key(u, 1), K.vel_key(u, 1), K.clock_key(u, 0),
+                                    K.clock_key(u, 1), rate, -1.0, sat, satv, r_rx, np.zeros(3),
+                                    frame.ecef_T_nav, np.zeros(3), 1.0, 0.0, nm)
+        assert abs(fd.unwhitenedError(vals)[0]) < 1e-5  # 10 um/s (constant drift here)
+    # IMU factor between the true states with the ideal IMU.
+    params = model.imu_params(s, frame.n_gravity(st0.position()), frame.omega_t, 1e-6)
+    pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
+    for j in range(int(ds.gnss_imu_index[e - 1]), i):
+        pim.integrateMeasurement(ds.imu_accel[u, j], ds.imu_gyro[u, j], ds.dt_imu)
+    f = gtsam.CombinedImuFactor(K.pose_key(u, 0), K.vel_key(u, 0), K.pose_key(u, 1),
+                                K.vel_key(u, 1), K.bias_key(u, 0), K.bias_key(u, 1), pim)
+    err = f.unwhitenedError(vals)
+    # [rot, pos, vel, bias]: 1 s of preintegration; Euler error ~ 1e-6 (gtsam, 100 Hz).
+    assert np.all(np.abs(err[:3]) < 1e-6) and np.all(np.abs(err[3:9]) < 1e-3)
+    # UWB range factor at truth.
+    m = int(np.searchsorted(ds.uwb_imu_index, i))
+    pt = frame.to_t(ds.truth_ecef[3, i])
+    vals.insert(K.point_key(3, 1), pt)
+    fr = gtsam.RangeFactor3D(K.pose_key(u, 1), K.point_key(3, 1), ds.uwb_range[2, m], nm)
+    assert abs(fr.unwhitenedError(vals)[0]) < 1e-6
+    # The implicit-drift clock factor b_k - 2 b_{k-1} + b_{k-2} at the true (noise-free,
+    # constant-drift) clock: zero, with a sigma of 1 ps it would show any mismatch.
+    b = ds.truth_clock_bias_s[u]
+    ks = [K.clock_key(u, 10 + j) for j in range(3)]
+    fc = model.linear_clock_factor(ks, [1.0, -2.0, 1.0], 1e-12)
+    vals_c = gtsam.Values()
+    for j, key in enumerate(ks):
+        vals_c.insert(key, float(b[e - 2 + j]))
+    assert fc.error(vals_c) < 1e-3
+    assert C_M_PER_S * abs(b[e] - 2 * b[e - 1] + b[e - 2]) < 1e-6
+
+
+def test_noise_free_graph_reproduces_truth(noise_free_ds):
+    ds = noise_free_ds
+    ctx = RunContext(ds)
+    ranges = ds.uwb_range
+    out = run_graph(ds, GraphConfig(), "host", wingmen=ctx.wingmen, ranges=ranges)
+    for sol in (out.causal[0], out.smoothed[0]):
+        m = position_metrics(sol, ds, warmup_s=0.0)
+        assert m.rmse_3d_m < 1e-3, m  # 1 mm: noise-free sensors, exact models
+
+
+def test_zero_satellites_for_30s_continues():
+    ds = simulate(load_scenario("quick", ["gnss.outage_start_s=50", "gnss.outage_duration_s=30",
+                                          "uwb.nlos_links=0"], duration_s=120.0))
+    out = run_graph(ds, GraphConfig(), "host")
+    sol = out.causal[0]
+    k = np.rint(sol.t / ds.dt_imu).astype(int)
+    err = np.linalg.norm(sol.ecef - ds.truth_ecef[0, k], axis=-1)
+    assert np.all(np.isfinite(err))
+    during = err[(sol.t >= 50) & (sol.t < 80)]
+    after = err[sol.t >= 110]
+    assert during.max() < 200.0  # coasting on the IMU for 30 s
+    assert after.max() < 5.0  # back on GNSS
+
+
+def test_host_graph_agrees_with_ekf_one_wingman_los():
+    """Same information, same answer: one wingman, LOS ranges, keyframes at the UWB rate."""
+    ds = simulate(load_scenario("quick", ["swarm.wingmen=1", "uwb.nlos_links=0",
+                                          "gnss.host_visible=3", "graph.keyframe_hz=10"],
+                                duration_s=120.0, seed=4))
+    cfg = EkfConfig()
+    wingmen = run_wingmen(ds, cfg)
+    ekf = run_cooperative(ds, wingmen, cfg)
+    g = get("isam2:none").run(RunContext(ds, ekf_cfg=cfg))[0].host
+    t = ds.t_gnss[ds.t_gnss >= 60]
+    d = np.linalg.norm(g.ecef[g.at(t)] - ekf.ecef[ekf.at(t)], axis=-1)
+    e_ekf = position_metrics(ekf, ds).rmse_3d_m
+    e_g = position_metrics(g, ds).rmse_3d_m
+    # The two causal estimates differ by far less than either's error (linearisation and the
+    # Doppler/clock formulation differ; the information is the same).
+    assert np.sqrt(np.mean(d**2)) < 0.5 * e_ekf, (np.sqrt(np.mean(d**2)), e_ekf, e_g)
+    assert e_g == pytest.approx(e_ekf, rel=0.5)
+
+
+def test_indeterminant_system_is_caught_and_recovered():
+    """With the exact clock sigma, Cholesky meets an indeterminant system (measured at the
+    third keyframe); the run records it, rebuilds with QR, and finishes accurately."""
+    ds = simulate(load_scenario("quick", ["uwb.nlos_links=0"], duration_s=70.0))
+    out = run_graph(ds, GraphConfig(clock_sd_floor_s=0.0, factorization="CHOLESKY"), "host")
+    fails = out.info["failures"]
+    assert fails and fails[0]["kind"] == "indeterminant"
+    assert fails[0]["key"].startswith(("b[", "c[", "x[", "v["))
+    assert "t_s" in fails[0] and fails[0]["recovery"].startswith("rebuild")
+    assert position_metrics(out.causal[0], ds, warmup_s=10.0).rmse_3d_m < 2.0
+
+
+def test_asymmetric_cauchy_is_one_sided():
+    """The one-sided kernel down-weights ranges measured too long (NLOS) only."""
+    vals = gtsam.Values()
+    vals.insert(K.pose_key(0, 0), gtsam.Pose3())
+    vals.insert(K.point_key(1, 0), np.array([10.0, 0.0, 0.0]))
+
+    def cost(kernel, measured):
+        f = gtsam.RangeFactor3D(K.pose_key(0, 0), K.point_key(1, 0), measured,
+                                model.range_noise(0.1, kernel))
+        return f.error(vals)
+
+    gauss = cost(None, 11.0)  # 10 sigma either way: 50
+    assert cost("acauchy", 11.0) < 0.2 * gauss  # too long: robust
+    assert cost("acauchy", 9.0) == pytest.approx(cost(None, 9.0))  # too short: Gaussian
+    assert cost("cauchy", 9.0) == pytest.approx(cost("cauchy", 11.0))  # symmetric kernel
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_regression_best_graph_beats_thesis_ekf_on_quick(seed):
+    """The pin users run: on quick.toml the best graph pipeline (iSAM2, causal, on the ranges the
+    ch. 5 detector did not flag) beats every thesis EKF pipeline, causal against causal."""
+    ds = simulate(load_scenario("quick", seed=seed))
+    ctx = RunContext(ds)
+    rmse = {}
+    for name in ("ekf:none", "ekf:detect", "ekf:irwgh", "isam2:flag"):
+        rmse[name] = ctx.metrics(get(name).run(ctx)[0].host)["rmse_3d_m"]
+    best_ekf = min(rmse["ekf:none"], rmse["ekf:detect"], rmse["ekf:irwgh"])
+    assert rmse["isam2:flag"] < best_ekf, rmse
