@@ -1,4 +1,5 @@
-"""The ``fgnav`` command line: ``fgnav simulate``, ``fgnav run`` (see ``fgnav --help``).
+"""The ``fgnav`` command line: ``fgnav simulate``, ``fgnav run``, ``fgnav sweep``, ``fgnav bench``
+(see ``fgnav --help``).
 
 Configuration errors (unknown key, wrong type, impossible value, unreadable dataset) print one
 line naming the key and the reason and exit with status 2, never a traceback.
@@ -98,6 +99,28 @@ def cmd_run(args) -> int:
     return main_run(args)
 
 
+def cmd_sweep(args) -> int:
+    from fgnav.sweep import main_sweep
+
+    return main_sweep(args)
+
+
+def cmd_bench(args) -> int:
+    from fgnav.bench import main_bench
+
+    return main_bench(args)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fgnav",
@@ -134,6 +157,45 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pr.add_argument("--no-figures", dest="figures", action="store_false", help="skip the PNGs")
     pr.set_defaults(func=cmd_run)
+
+    pw = sub.add_parser(
+        "sweep",
+        help="run a grid of scenarios x seeds x pipelines on Dask (resumable)",
+        description="Run every grid point x seed of GRID.toml as one Dask task, one record per"
+        " finished task (an interrupted sweep resumes), then write aggregate.csv/.md and"
+        " figures. GRID.toml format: see fgnav/sweep.py (shipped: fgnav/scenarios/sweep_*.toml)."
+        " Exit status 1 when some task failed, 2 on a bad grid file.",
+    )
+    pw.add_argument("grid", type=Path, help="grid file (TOML)")
+    where = pw.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                       help="worker processes of the local Dask cluster (default: CPU count)")
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="use a running Dask scheduler (tcp://host:8786) instead")
+    pw.add_argument("--out", type=Path, default=None,
+                    help="output folder (default results/sweep-<grid name>)")
+    pw.add_argument("--retry-failed", action="store_true",
+                    help="run again the tasks recorded as failed")
+    pw.add_argument("--no-figures", dest="figures", action="store_false", help="skip the PNGs")
+    pw.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    pw.set_defaults(func=cmd_sweep)
+
+    pb = sub.add_parser(
+        "bench",
+        help="time simulation, every pipeline and RWGH on the full thesis scenario",
+        description="Benchmarks on one simulated dataset (default thesis_8sats, 3600 s):"
+        " simulation stages, EKF pipelines, classic vs improved RWGH per epoch, graph pipelines"
+        " when registered. Writes bench.json (atomically).",
+    )
+    _scenario_args(pb, optional=True)
+    pb.add_argument("-o", "--out", type=Path, default=Path("bench.json"),
+                    help="output JSON file (default bench.json)")
+    pb.add_argument("--pipelines", default=None,
+                    help="comma-separated pipelines to time, or 'all' (default: every registered)")
+    pb.add_argument("--rwgh-epochs", type=_positive_int, default=200, metavar="N",
+                    help="UWB epochs timed for classic vs improved RWGH (default 200)")
+    pb.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
+    pb.set_defaults(func=cmd_bench)
     return p
 
 

@@ -540,7 +540,6 @@ class _Builder:
         ds = self.ds
         ik = int(self.kf_idx[k])
         W = ds.n_wingmen
-        cfg = self.cfg
         for i in range(W):
             w_uav = i + 1
             r = self.ranges[i, uwb_here]
