@@ -70,6 +70,9 @@ class GraphConfig:
     factorization : str
         ``"CHOLESKY"`` (fast) or ``"QR"``; failures are retried with QR anyway.
     relinearize_skip, relinearize_threshold, wildfire : iSAM2 settings.
+        Threshold 1.0 (0 selects a per-type map, :func:`_threshold_map`) and wildfire 0.01:
+        measured on 900 s of thesis_8sats, the update time stays ~2 ms instead of growing to
+        6-11 ms with 0.1 / 0.001, at equal RMSE (0.254 m causal, 0.23 m smoothed).
     integration_cov : float
         Preintegration's integration covariance [m^2/s]: 1e-6 regularises long IMU chains
         (below 1e-7 Cholesky reported indeterminant systems on GNSS-only chains, measured).
@@ -101,8 +104,8 @@ class GraphConfig:
     fixed_lag_s: float = 10.0
     factorization: str = "CHOLESKY"
     relinearize_skip: int = 10
-    relinearize_threshold: float = 0.1
-    wildfire: float = 1e-3
+    relinearize_threshold: float = 1.0
+    wildfire: float = 1e-2
     integration_cov: float = 1e-6
     kernel: str | None = None
     kernel_width: float = 0.0
@@ -186,7 +189,10 @@ class _Builder:
     def _params(self, factorization=None):
         p = gtsam.ISAM2Params()
         p.relinearizeSkip = self.cfg.relinearize_skip
-        p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        if self.cfg.relinearize_threshold > 0:
+            p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        else:
+            p.setRelinearizeThreshold(_threshold_map())
         p.setFactorization(factorization or self.cfg.factorization)
         p.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(self.cfg.wildfire))
         return p
@@ -582,6 +588,18 @@ class _Builder:
 
 class _Diverged(Exception):
     pass
+
+
+def _threshold_map():
+    """Per-type relinearisation thresholds (every key letter covered, DESIGN.md): poses 0.01 rad
+    / 0.5 m, velocities 0.5 m/s, biases 1e-3, clocks 1e-7 s (30 m), wingman points 1 m."""
+    tm = gtsam.ISAM2ThresholdMap()
+    tm.insert(("x", np.array([0.01, 0.01, 0.01, 0.5, 0.5, 0.5])))
+    tm.insert(("v", np.full(3, 0.5)))
+    tm.insert(("b", np.full(6, 1e-3)))
+    tm.insert(("c", np.array([1e-7])))
+    tm.insert(("l", np.full(3, 1.0)))
+    return tm
 
 
 def _subset_values(values: gtsam.Values, keys) -> gtsam.Values:
