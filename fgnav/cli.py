@@ -191,7 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("-o", "--out", type=Path, default=Path("bench.json"),
                     help="output JSON file (default bench.json)")
     pb.add_argument("--pipelines", default=None,
-                    help="comma-separated pipelines to time, or 'all' (default: every registered)")
+                    help="comma-separated pipelines to time, or 'all' (default: every EKF"
+                    " pipeline and each graph estimator's oracle and irwgh)")
     pb.add_argument("--rwgh-epochs", type=_positive_int, default=200, metavar="N",
                     help="UWB epochs timed for classic vs improved RWGH (default 200)")
     pb.add_argument("-q", "--quiet", action="store_true", help="no progress messages")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import gtsam
 import numpy as np
@@ -39,20 +40,20 @@ class TangentFrame:
 
     origin_lla: np.ndarray
 
-    @property
+    @cached_property
     def r0_e(self) -> np.ndarray:
         return geodesy.lla_to_ecef(self.origin_lla)
 
-    @property
+    @cached_property
     def R_et(self) -> np.ndarray:
         """Rotation tangent ENU -> ECEF."""
         return geodesy.R_en_from_lla(self.origin_lla)
 
-    @property
+    @cached_property
     def ecef_T_nav(self) -> gtsam.Pose3:
         return gtsam.Pose3(gtsam.Rot3(self.R_et), self.r0_e)
 
-    @property
+    @cached_property
     def omega_t(self) -> np.ndarray:
         """Earth rate resolved in the tangent frame [rad/s]."""
         return self.R_et.T @ np.array([0.0, 0.0, OMEGA_IE_RAD_PER_S])

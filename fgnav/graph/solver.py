@@ -164,7 +164,11 @@ class _Builder:
                                                                  / self.s.gnss.rate_hz)))]):
             raise ValueError("keyframe_hz must be a multiple of the GNSS rate")
         # UWB epochs assigned to keyframes: (t_{k-1}, t_k].
-        self.kf_uwb = np.searchsorted(self.kf_idx, ds.uwb_imu_index, side="left")
+        self.uwb_idx = ds.uwb_imu_index
+        self.kf_uwb = np.searchsorted(self.kf_idx, self.uwb_idx, side="left")
+        # Wingmen's shared positions in the tangent frame, once.
+        self.wing_t = (None if wingmen is None
+                       else [self.frame.to_t(w.ecef) for w in wingmen])
         self.sigma_pr = self.s.gnss.pr_sigma_m
         self.sigma_dop = model.doppler_sigma_mps(self.s, self.kf_dt)
         self.sigma_uwb = self.s.uwb.sigma_m
@@ -392,7 +396,7 @@ class _Builder:
         pred = {}
         host_track = {}  # uav -> {imu index: predicted tangent position}
         uwb_here = np.flatnonzero(self.kf_uwb == k)
-        uwb_idx = set(int(ds.uwb_imu_index[j]) for j in uwb_here)
+        uwb_idx = set(int(self.uwb_idx[j]) for j in uwb_here)
         for u in self.uavs:
             xk, vk, bk, ck = (K.pose_key(u, k), K.vel_key(u, k), K.bias_key(u, k),
                               K.clock_key(u, k))
@@ -555,25 +559,26 @@ class _Builder:
                 continue
             if self.mode == "host":
                 sol = self.wingmen[i]
-                m_k = int(np.searchsorted(ds.uwb_imu_index, ik))
-                if m_k >= ds.t_uwb.size or ds.uwb_imu_index[m_k] != ik:
+                wt = self.wing_t[i]
+                m_k = int(np.searchsorted(self.uwb_idx, ik))
+                if m_k >= self.uwb_idx.size or self.uwb_idx[m_k] != ik:
                     continue  # no shared wingman solution at this keyframe
-                p_w_k = self.frame.to_t(sol.ecef[m_k])
+                p_w_k = wt[m_k]
                 other_key = self._wingman_point(w_uav, k, p_w_k, sol.cov_ecef[m_k], add, vals)
 
-                def wing_pos(m, sol=sol):
-                    return self.frame.to_t(sol.ecef[m])
+                def wing_pos(m, wt=wt):
+                    return wt[m]
             else:
                 other_key = K.pose_key(w_uav, k)
                 p_w_k = pred[w_uav].position()
 
                 def wing_pos(m, w_uav=w_uav):
-                    return track[w_uav][int(ds.uwb_imu_index[m])]
+                    return track[w_uav][int(self.uwb_idx[m])]
             p_h_k = pred[0].position()
             d_k = float(np.linalg.norm(p_h_k - p_w_k))
             for jj in np.flatnonzero(ok):
                 m = int(uwb_here[jj])
-                im = int(ds.uwb_imu_index[m])
+                im = int(self.uwb_idx[m])
                 p_h = track[0].get(im, p_h_k)
                 d_j = float(np.linalg.norm(p_h - wing_pos(m)))
                 r_c = float(r[jj]) + (d_k - d_j)
