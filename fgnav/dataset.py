@@ -13,12 +13,12 @@ no pickled objects, so ``numpy.load(path, allow_pickle=False)`` reads them.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
+from fgnav.atomic import atomic_write
 from fgnav.scenario import Scenario, scenario_from_dict
 
 __all__ = ["Dataset", "ARRAYS", "load_dataset", "save_dataset", "DatasetError"]
@@ -177,21 +177,9 @@ def save_dataset(ds: Dataset, path: str | os.PathLike) -> Path:
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_suffix(path.suffix + ".npz") if path.suffix else path.with_suffix(".npz")
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = ds.arrays()
     payload["scenario_toml"] = np.array(scenario_to_toml(ds.scenario))
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda fh: np.savez(fh, **payload), binary=True)
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:

@@ -21,17 +21,17 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fgnav import geodesy  # noqa: E402
+from fgnav.atomic import atomic_write  # noqa: E402
 from fgnav.metrics import evaluation_times  # noqa: E402
 
 __all__ = ["write_figures"]
 
 
 def _save(fig, path: Path) -> Path:
-    # Atomic like the reports: render to a temporary name, then rename.
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    """Render ``fig`` to ``path`` atomically, like the reports."""
+    atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110, bbox_inches="tight"),
+                 binary=True)
     plt.close(fig)
-    tmp.replace(path)
     return path
 
 

@@ -5,31 +5,19 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import tomllib
 from importlib import resources
 from pathlib import Path
+
+from fgnav.atomic import atomic_write
 
 __all__ = ["write_atomic", "thesis_tables", "format_pipeline_table", "format_thesis_table",
            "write_report"]
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def write_atomic(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (:func:`fgnav.atomic.atomic_write`)."""
+    return atomic_write(path, lambda fh: fh.write(text))
 
 
 def thesis_tables() -> dict:
