@@ -302,7 +302,7 @@ class Rwgh(_Processor):
     The RWGH fix is seeded by the host's INS prediction (prior, only to pick the right root and
     seed Gauss-Newton). A link is flagged NLOS when its measured range exceeds the corrected
     one by more than 4 sigma_UWB + 1 m (for the detection scores; the filter gets the corrected
-    distance of every link, as in the thesis).
+    distance of every link, as in the thesis), with the variance of :meth:`fix_variance`.
     """
 
     def __init__(self, ds: Dataset, improved: bool, exponent: float = 10.0,
@@ -316,7 +316,9 @@ class Rwgh(_Processor):
         self.n_rejected = 0
 
     def __call__(self, ctx):
-        from fgnav.nlos.trilateration import improved_rwgh, rwgh
+        from fgnav.nlos import trilateration as _tri
+
+        improved_rwgh, rwgh = _tri.improved_rwgh, _tri.rwgh
 
         ranges = np.asarray(ctx.ranges_m, dtype=float)
         if np.isfinite(ranges).sum() < max(self.min_subset, 4):
@@ -348,7 +350,26 @@ class Rwgh(_Processor):
         self.record.solves[ctx.m] = res.n_solves
         corrected = np.asarray(res.corrected_ranges, dtype=float)
         flags = np.isfinite(ranges) & (ranges - corrected > 4.0 * self.sigma + 1.0)
-        return self._store(ctx.m, corrected, np.zeros(ranges.shape), flags)
+        return self._store(ctx.m, corrected, np.full(ranges.shape, self.fix_variance(res)),
+                           flags)
+
+    def fix_variance(self, res) -> float:
+        """Variance [m^2] given to each corrected distance (a departure from the thesis).
+
+        The n corrected distances are n views of one fix X_hat, so they share its error: each
+        gets n (R_bar + (sigma_UWB GDOP)^2), with R_bar and GDOP the weight-averaged subset
+        residual [m^2] and GDOP. With sigma_UWB alone (the thesis) the EKF's NEES is ~7 and
+        the graph, which keeps every sample, follows the fix's error (measured, thesis_8sats
+        seed 2, 600 s: EKF 0.722 -> 0.662 m, iSAM2 1.148 -> 0.694 m with this variance).
+        """
+        w, R, g = res.weights, res.subset_residuals, res.subset_gdop
+        ok = np.isfinite(R) & np.isfinite(g) & (w > 0)
+        if not ok.any():
+            return 0.0
+        r_bar = float(np.sum(w[ok] * R[ok]) / np.sum(w[ok]))
+        gdop = float(np.sum(w[ok] * g[ok]) / np.sum(w[ok]))
+        n = int(np.count_nonzero(res.valid))
+        return n * (r_bar + (self.sigma * gdop) ** 2)
 
 
 def make_processor(nlos: str, ds: Dataset):
