@@ -373,13 +373,19 @@ class Rwgh(_Processor):
 
 
 def make_processor(nlos: str, ds: Dataset):
-    """The range processor of an NLOS handling name for the cooperative EKF."""
+    """The range processor of an NLOS handling name for the cooperative EKF, with the
+    scenario's ``[nlos]`` settings."""
+    from fgnav.nlos.detect import DetectorConfig
+
+    c = ds.scenario.nlos
     if nlos == "detect":
-        return DetectCompensate(ds)
-    if nlos == "rwgh":
-        return Rwgh(ds, improved=False)
-    if nlos == "irwgh":
-        return Rwgh(ds, improved=True)
+        return DetectCompensate(ds, DetectorConfig(
+            v_max_mps=c.v_max_mps, sigma_uwb_m=ds.scenario.uwb.sigma_m,
+            sigma_ins_m=c.sigma_ins_m, std_window=c.std_window, std_factor=c.std_factor,
+            max_hold_s=c.max_hold_s))
+    if nlos in ("rwgh", "irwgh"):
+        return Rwgh(ds, improved=nlos == "irwgh", exponent=c.rwgh_exponent,
+                    min_subset=c.rwgh_min_subset)
     raise ValueError(f"no EKF range processor for NLOS handling {nlos!r}")
 
 
