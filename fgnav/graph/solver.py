@@ -213,6 +213,26 @@ class _Builder:
         else:
             self.solver.update(graph, values)
 
+    def _forget_before(self, k: int) -> None:
+        """Fixed-lag: drop the Python copies of factors and values older than twice the lag
+        (a rebuild only needs the window), so memory stays bounded over long runs."""
+        n_keep = int(np.ceil(2.0 * self.cfg.fixed_lag_s / self.kf_dt)) + 2
+        old = k - n_keep
+        if old < 0 or self.factors_by_kf[old] is None:
+            return
+        self.factors_by_kf[old] = None
+        for u in self.uavs:
+            for key in (K.pose_key(u, old), K.vel_key(u, old), K.bias_key(u, old),
+                        K.clock_key(u, old), K.point_key(u, old)):
+                if self.values.exists(key):
+                    self.values.erase(key)
+                self.timestamps.pop(key, None)
+        for w in range(1, self.ds.n_uavs):
+            key = K.point_key(w, old)
+            if self.values.exists(key):
+                self.values.erase(key)
+            self.timestamps.pop(key, None)
+
     def _estimate(self, getter: str, key):
         return getattr(self.solver, getter)(key)
 
@@ -225,7 +245,7 @@ class _Builder:
         stamps = {}
         for kk, fl in enumerate(self.factors_by_kf):
             t_kk = self.ds.t_imu[self.kf_idx[kk]]
-            if t_kk < t_min - self.kf_dt:
+            if fl is None or t_kk < t_min - self.kf_dt:
                 continue
             for f, kind in fl:
                 if drop_measurements and kk == k and kind in ("gnss", "uwb"):
@@ -258,6 +278,8 @@ class _Builder:
             self.factors_by_kf.append(list(zip([graph.at(i) for i in range(graph.size())],
                                                kinds, strict=True)))
             self.values.insert(vals)
+            if self.cfg.solver == "fixedlag":
+                self._forget_before(k)
             t0 = time.perf_counter()
             self._solve_keyframe(k, graph, vals, stamps, pred)
             self.t_update.append(time.perf_counter() - t0)
