@@ -36,7 +36,7 @@ def main() -> None:
     # Warm the EKF kernels on a tiny run so that JIT time is not counted.
     get("ekf:none").run(RunContext(simulate(load_scenario(args.scenario, duration_s=5.0))))
     t0 = time.perf_counter()
-    ctx.wingmen
+    _ = ctx.wingmen  # the wingmen filters, timed once
     t_wing = time.perf_counter() - t0
     ekf = get("ekf:none").run(ctx)[0]
     t_ekf_host = ekf.runtime_s
