@@ -166,7 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
         " figures. GRID.toml format: see fgnav/sweep.py (shipped: fgnav/scenarios/sweep_*.toml)."
         " Exit status 1 when some task failed, 2 on a bad grid file.",
     )
-    pw.add_argument("grid", type=Path, help="grid file (TOML)")
+    pw.add_argument("grid", type=Path,
+                    help="grid file (TOML), or a shipped grid name (sweep_quick, sweep_thesis)")
     where = pw.add_mutually_exclusive_group()
     where.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                        help="worker processes of the local Dask cluster (default: CPU count)")

@@ -1,0 +1,351 @@
+"""``fgnav bench`` (and ``benchmarks/run_all.py``): every benchmark on one full thesis dataset.
+
+One dataset is simulated (default ``thesis_8sats``, 3600 s, 1 host + 9 wingmen, 100 Hz IMU) and
+then timed on it:
+
+* ``simulate``: the simulator's stages (its progress messages) and the total;
+* ``pipelines``: the wingmen's shared TC filters, then every registered EKF pipeline (``tc:*``,
+  ``ekf:*``) one after the other on one :class:`fgnav.pipelines.RunContext`; the wall time of each
+  host pipeline excludes the shared wingmen filters (reported once, ``wingmen_ekf``);
+* ``rwgh``: classic vs improved RWGH (:func:`fgnav.nlos.rwgh`, :func:`fgnav.nlos.improved_rwgh`)
+  per UWB epoch, on epochs of the dataset spread evenly over the run (anchors: the wingmen's
+  true positions; ranges: the measured ones, NLOS included), interleaved, the minimum of
+  ``repeat`` runs per epoch kept (as ``timeit`` advises), like ``benchmarks/bench_rwgh.py``;
+* ``graph``: the graph pipelines (``isam2``, ``fixedlag``, ``batch``, ``swarm-*``, whatever is
+  registered) the same way -- by default each graph estimator with ``oracle`` (true NLOS
+  samples dropped: the estimator's own cost, no NLOS processing) and ``irwgh`` (the thesis'
+  method) -- or ``{"status": "skipped"}`` when no graph pipeline is registered.
+
+``bench.json`` (written atomically) holds those sections, the ``ratios`` (graph / EKF wall
+time for pipelines of the same NLOS handling; the graph's ``detect``/``rwgh``/``irwgh``
+pipelines reuse the ranges cleaned by the EKF pipeline of the same name, run first, so their
+time excludes the NLOS processing and ``*:oracle`` gives the fair estimator-to-estimator
+ratio; improved / classic RWGH per-epoch time),
+``real_time_factors`` (simulated duration / wall time, > 1: faster than real time), machine
+information and ``total_wall_s``. A numba warm-up on a 5 s run comes first (``warmup_s``) so
+the timings are steady-state. A pipeline that raises is recorded with its error; the others run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+from fgnav.report import write_atomic
+
+__all__ = ["machine_info", "time_rwgh", "default_pipelines", "run_bench", "format_summary",
+           "main_bench"]
+
+EKF_ESTIMATORS = ("tc", "ekf")
+"""Estimators timed in the ``pipelines`` section; every other one is a graph benchmark."""
+
+DEFAULT_GRAPH_NLOS = ("oracle", "irwgh", "acauchy")
+"""NLOS handlings of the graph pipelines timed by default."""
+
+DEFAULT_GRAPH_ESTIMATORS = ("isam2", "fixedlag", "swarm-fixedlag")
+"""Graph estimators timed by default. The full-history swarm solvers (``swarm-isam2``,
+``swarm-batch``) and the batch smoother are left out of the default on the full 3600 s
+scenario: a 10-UAV hour in full-history iSAM2 grew past 17 GB of memory (measured), and
+they are timed on request with ``--pipelines``."""
+
+
+def default_pipelines() -> list[str]:
+    """Every registered EKF pipeline, and the default graph estimators x NLOS handlings."""
+    from fgnav.pipelines import REGISTRY, resolve_names
+
+    names = resolve_names("all")
+    return [n for n in names if REGISTRY[n].estimator in EKF_ESTIMATORS
+            or (REGISTRY[n].estimator in DEFAULT_GRAPH_ESTIMATORS
+                and REGISTRY[n].nlos in DEFAULT_GRAPH_NLOS)]
+
+
+def machine_info() -> dict:
+    """CPU count, platform and the versions the timings depend on."""
+    import numba
+    import scipy
+
+    from fgnav import __version__
+
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        usable = os.cpu_count()
+    info = {
+        "cpu_count": os.cpu_count(),
+        "cpus_usable": usable,
+        "machine": platform.machine(),
+        "processor": platform.processor() or None,
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "numba": numba.__version__,
+        "fgnav": __version__,
+        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    }
+    try:
+        from importlib.metadata import version
+
+        import gtsam  # noqa: F401
+
+        info["gtsam"] = version("gtsam")
+    except Exception:  # gtsam is optional for the EKF benchmarks
+        info["gtsam"] = None
+    return info
+
+
+def _error(exc: BaseException) -> dict:
+    return {"type": type(exc).__name__, "message": str(exc),
+            "traceback": "".join(traceback.format_exception(exc))}
+
+
+def time_rwgh(ds, n_epochs: int = 200, repeat: int = 3) -> dict:
+    """Per-epoch wall time of classic and improved RWGH on ``n_epochs`` UWB epochs of ``ds``.
+
+    Epochs are spread evenly over the run; anchors are the wingmen's true ECEF positions at the
+    epoch, ranges the measured ones (NaN-free epochs only). Calls alternate in order (classic
+    first on even epochs) and each is timed ``repeat`` times, the minimum kept.
+
+    Returns
+    -------
+    dict
+        Per method: ``mean_us``, ``median_us``, ``p95_us`` per epoch, ``n_solves`` (subset
+        solves at the first epoch), ``median_error_m`` (3D, against the true host); and
+        ``n_epochs``, ``nlos_epochs`` (epochs with at least one NLOS range), ``repeat``.
+    """
+    from fgnav.nlos import improved_rwgh, rwgh
+
+    k_imu = ds.uwb_imu_index
+    ok = np.flatnonzero(np.all(np.isfinite(ds.uwb_range), axis=0))
+    picks = ok[np.unique(np.linspace(0, ok.size - 1, min(n_epochs, ok.size)).astype(int))]
+    funcs = {"classic": rwgh, "improved": improved_rwgh}
+    epochs = [(ds.truth_ecef[1:, k_imu[m]], ds.uwb_range[:, m], ds.truth_ecef[0, k_imu[m]])
+              for m in picks]
+    for anchors, ranges, _ in epochs[:5]:  # warm-up: imports, caches
+        for f in funcs.values():
+            f(anchors, ranges)
+    times = {k: [] for k in funcs}
+    errs = {k: [] for k in funcs}
+    solves = {}
+    for i, (anchors, ranges, host) in enumerate(epochs):
+        order = ("classic", "improved") if i % 2 == 0 else ("improved", "classic")
+        for name in order:
+            best = np.inf
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                res = funcs[name](anchors, ranges)
+                best = min(best, time.perf_counter() - t0)
+            times[name].append(best)
+            errs[name].append(float(np.linalg.norm(res.position - host)))
+            solves.setdefault(name, int(res.n_solves))
+    out = {"n_epochs": len(epochs), "repeat": repeat,
+           "nlos_epochs": int(np.sum(ds.uwb_nlos[:, picks].any(axis=0))),
+           "anchors": "true wingman positions", "prior": None}
+    for name in funcs:
+        us = np.asarray(times[name]) * 1e6
+        out[name] = {"mean_us": float(us.mean()), "median_us": float(np.median(us)),
+                     "p95_us": float(np.percentile(us, 95)), "n_solves": solves[name],
+                     "median_error_m": float(np.median(errs[name]))}
+    return out
+
+
+def _run_pipelines(ctx, names: list[str], say) -> dict:
+    from fgnav.pipelines import get
+
+    out = {}
+    duration = float(ctx.ds.t_imu[-1])
+    for name in names:
+        say(f"pipeline {name}")
+        t0 = time.perf_counter()
+        try:
+            results = get(name).run(ctx)
+        except Exception as exc:  # recorded; the other pipelines still run
+            out[name] = {"status": "failed", "wall_s": time.perf_counter() - t0,
+                         "error": _error(exc)}
+            continue
+        wall = time.perf_counter() - t0
+        out[name] = {
+            "status": "ok",
+            "wall_s": wall,
+            "real_time_factor": duration / wall if wall > 0 else None,
+            "modes": {r.mode: {"runtime_s": r.runtime_s,
+                               "host_rmse_3d_m": ctx.metrics(r.host)["rmse_3d_m"]}
+                      for r in results},
+        }
+    return out
+
+
+def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int = 200,
+              progress=None) -> dict:
+    """Run every benchmark on ``scenario``; returns the ``bench.json`` document.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    pipelines : list of str, optional
+        Pipeline names to time (default :func:`default_pipelines`).
+    rwgh_epochs : int
+        UWB epochs for the RWGH timing.
+    progress : callable(str), optional
+    """
+    from fgnav.pipelines import REGISTRY, RunContext, resolve_names
+    from fgnav.scenario import load_scenario, scenario_to_dict
+    from fgnav.sim import simulate
+
+    say = progress or (lambda _msg: None)
+    t_total = time.perf_counter()
+    resolve_names("all")  # registers the plugins' pipelines
+    names = default_pipelines() if pipelines is None else list(pipelines)
+    ekf_names = [n for n in names if REGISTRY[n].estimator in EKF_ESTIMATORS]
+    graph_names = [n for n in names if REGISTRY[n].estimator not in EKF_ESTIMATORS]
+    duration = float(scenario.duration_s)
+    doc: dict = {"format": "fgnav-bench/1", "scenario": scenario_to_dict(scenario),
+                 "duration_s": duration, "machine": machine_info()}
+
+    say("warm-up (numba JIT cache) on a 5 s run")
+    t0 = time.perf_counter()
+    tiny = simulate(load_scenario("quick", duration_s=5.0))
+    tiny_ctx = RunContext(tiny, 0.0)
+    for name in names:
+        try:
+            REGISTRY[name].run(tiny_ctx)
+        except Exception:  # a failure here shows again, recorded, in the timed run
+            pass
+    del tiny, tiny_ctx
+    doc["warmup_s"] = time.perf_counter() - t0
+
+    say(f"simulate {scenario.name}, {duration:g} s")
+    marks: list[tuple[str, float]] = []
+    t0 = time.perf_counter()
+    ds = simulate(scenario, progress=lambda msg: marks.append((msg, time.perf_counter())))
+    t_sim = time.perf_counter() - t0
+    ends = [t for _, t in marks[1:]] + [t0 + t_sim]
+    doc["simulate"] = {
+        "total_s": t_sim,
+        "stages_s": {msg: end - start for (msg, start), end in zip(marks, ends, strict=True)},
+        "imu_samples_per_uav": int(ds.t_imu.size),
+        "n_uavs": int(ds.n_uavs),
+    }
+
+    ctx = RunContext(ds)
+    say("wingmen TC filters (shared)")
+    t0 = time.perf_counter()
+    ctx.wingmen  # noqa: B018 - runs the shared wingmen filters once, timed here
+    doc["wingmen_ekf"] = {"wall_s": time.perf_counter() - t0, "n_wingmen": int(ds.n_wingmen)}
+    doc["pipelines"] = _run_pipelines(ctx, ekf_names, say)
+
+    say(f"RWGH classic vs improved on {rwgh_epochs} epochs")
+    doc["rwgh"] = time_rwgh(ds, rwgh_epochs)
+
+    if graph_names:
+        doc["graph"] = {"status": "ok", "pipelines": _run_pipelines(ctx, graph_names, say)}
+    else:
+        doc["graph"] = {"status": "skipped",
+                        "reason": "no graph pipelines (isam2:*, batch:*, ...) registered in"
+                        " fgnav.pipelines.REGISTRY" if pipelines is None else
+                        "no graph pipeline among --pipelines"}
+    del ctx, ds
+
+    doc["ratios"] = _ratios(doc)
+    doc["real_time_factors"] = _real_time_factors(doc)
+    doc["total_wall_s"] = time.perf_counter() - t_total
+    return doc
+
+
+def _ratios(doc: dict) -> dict:
+    r = doc["rwgh"]
+    ratios = {"rwgh_improved_over_classic_median": r["improved"]["median_us"]
+              / r["classic"]["median_us"],
+              "rwgh_improved_over_classic_mean": r["improved"]["mean_us"]
+              / r["classic"]["mean_us"]}
+    graph = doc["graph"].get("pipelines", {})
+    ekf = doc["pipelines"]
+    over = {}
+    for name, g in graph.items():
+        ref = f"ekf:{name.split(':', 1)[1]}"
+        e = ekf.get(ref)
+        if g.get("status") == "ok" and e and e.get("status") == "ok":
+            over[f"{name} / {ref}"] = g["wall_s"] / e["wall_s"]
+    ratios["graph_over_ekf_wall"] = over if over else None
+    return ratios
+
+
+def _real_time_factors(doc: dict) -> dict:
+    d = doc["duration_s"]
+    rtf = {"simulate": d / doc["simulate"]["total_s"], "wingmen_ekf": d / doc["wingmen_ekf"]
+           ["wall_s"]}
+    for section in (doc["pipelines"], doc["graph"].get("pipelines", {})):
+        for name, p in section.items():
+            if p.get("status") == "ok":
+                rtf[name] = p["real_time_factor"]
+    if doc["pipelines"].get("ekf:none", {}).get("status") == "ok":
+        rtf["ekf:none incl. wingmen"] = d / (doc["pipelines"]["ekf:none"]["wall_s"]
+                                             + doc["wingmen_ekf"]["wall_s"])
+    return rtf
+
+
+def format_summary(doc: dict) -> str:
+    """A plain-text summary of a ``bench.json`` document."""
+    m = doc["machine"]
+    lines = [
+        f"fgnav bench: {doc['scenario']['name']}, {doc['duration_s']:g} s simulated,"
+        f" {doc['simulate']['n_uavs']} UAVs; {m['cpus_usable']} usable CPUs, Python"
+        f" {m['python']}, numpy {m['numpy']}",
+        f"  warm-up (not counted below)         {doc['warmup_s']:8.1f} s",
+        f"  simulate                            {doc['simulate']['total_s']:8.1f} s",
+    ]
+    for stage, t in doc["simulate"]["stages_s"].items():
+        lines.append(f"    {stage:34s}{t:8.2f} s")
+    lines.append(f"  wingmen TC filters (shared)         {doc['wingmen_ekf']['wall_s']:8.1f} s")
+    sections = [doc["pipelines"], doc["graph"].get("pipelines", {})]
+    for sec in sections:
+        for name, p in sec.items():
+            if p["status"] == "ok":
+                rmse = ", ".join(f"{mode} {v['host_rmse_3d_m']:.3f} m"
+                                 for mode, v in p["modes"].items())
+                lines.append(f"  {name:36s}{p['wall_s']:8.1f} s   x{p['real_time_factor']:7.1f}"
+                             f" real time   host 3D RMSE {rmse}")
+            else:
+                lines.append(f"  {name:36s}  FAILED {p['error']['type']}:"
+                             f" {p['error']['message']}")
+    if doc["graph"]["status"] == "skipped":
+        lines.append(f"  graph benchmarks skipped: {doc['graph']['reason']}")
+    r = doc["rwgh"]
+    lines.append(f"  RWGH per epoch ({r['n_epochs']} epochs, {r['nlos_epochs']} with NLOS,"
+                 f" min of {r['repeat']}):")
+    for name in ("classic", "improved"):
+        x = r[name]
+        lines.append(f"    {name:9s} {x['n_solves']:4d} solves  median {x['median_us']:8.0f} us"
+                     f"  mean {x['mean_us']:8.0f} us  p95 {x['p95_us']:8.0f} us")
+    ra = doc["ratios"]
+    lines.append(f"  improved / classic RWGH: {ra['rwgh_improved_over_classic_median']:.3f}"
+                 " (medians)")
+    if ra["graph_over_ekf_wall"]:
+        for k, v in ra["graph_over_ekf_wall"].items():
+            lines.append(f"  {k}: {v:.2f}")
+    lines.append(f"  total wall time {doc['total_wall_s']:.1f} s")
+    return "\n".join(lines)
+
+
+def main_bench(args) -> int:
+    """``fgnav bench``: write ``bench.json`` and print the summary."""
+    from fgnav.cli import _load, _stderr_progress
+    from fgnav.pipelines import resolve_names
+    from fgnav.sweep import jsonable
+
+    say = _stderr_progress(not args.quiet)
+    scenario = _load(args)  # default thesis_8sats
+    names = resolve_names(args.pipelines) if args.pipelines else None
+    doc = run_bench(scenario, pipelines=names, rwgh_epochs=args.rwgh_epochs, progress=say)
+    out = Path(args.out)
+    write_atomic(out, json.dumps(jsonable(doc), indent=1, allow_nan=False) + "\n")
+    print(format_summary(doc))
+    print(f"wrote {out}")
+    return 0
