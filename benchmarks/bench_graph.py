@@ -23,8 +23,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scenario", default="thesis_8sats")
     ap.add_argument("--duration", type=float, default=None)
-    ap.add_argument("--pipelines", default="isam2:none,isam2:acauchy")
-    ap.add_argument("--swarm", default="swarm-fixedlag:acauchy,swarm-isam2:acauchy",
+    ap.add_argument("--pipelines", default="isam2:acauchy,isam2:flag")
+    ap.add_argument("--swarm", default="swarm-fixedlag:acauchy",
                     help="swarm pipelines to time ('' to skip)")
     args = ap.parse_args()
     s = load_scenario(args.scenario, duration_s=args.duration)
