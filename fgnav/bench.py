@@ -46,8 +46,8 @@ __all__ = ["machine_info", "time_rwgh", "default_pipelines", "run_bench", "forma
 EKF_ESTIMATORS = ("tc", "ekf")
 """Estimators timed in the ``pipelines`` section; every other one is a graph benchmark."""
 
-DEFAULT_GRAPH_NLOS = ("oracle", "irwgh", "acauchy")
-"""NLOS handlings of the graph pipelines timed by default."""
+DEFAULT_GRAPH = ("isam2:irwgh", "isam2:acauchy", "fixedlag:acauchy", "swarm-fixedlag:acauchy")
+"""Graph pipelines timed by default."""
 
 DEFAULT_GRAPH_ESTIMATORS = ("isam2", "fixedlag", "swarm-fixedlag")
 """Graph estimators timed by default. The full-history swarm solvers (``swarm-isam2``,
@@ -57,13 +57,11 @@ they are timed on request with ``--pipelines``."""
 
 
 def default_pipelines() -> list[str]:
-    """Every registered EKF pipeline, and the default graph estimators x NLOS handlings."""
+    """Every registered EKF pipeline, and the graph pipelines of :data:`DEFAULT_GRAPH`."""
     from fgnav.pipelines import REGISTRY, resolve_names
 
     names = resolve_names("all")
-    return [n for n in names if REGISTRY[n].estimator in EKF_ESTIMATORS
-            or (REGISTRY[n].estimator in DEFAULT_GRAPH_ESTIMATORS
-                and REGISTRY[n].nlos in DEFAULT_GRAPH_NLOS)]
+    return [n for n in names if REGISTRY[n].estimator in EKF_ESTIMATORS or n in DEFAULT_GRAPH]
 
 
 def machine_info() -> dict:
