@@ -49,11 +49,9 @@ EKF_ESTIMATORS = ("tc", "ekf")
 DEFAULT_GRAPH = ("isam2:irwgh", "isam2:acauchy", "fixedlag:acauchy", "swarm-fixedlag:acauchy")
 """Graph pipelines timed by default."""
 
-DEFAULT_GRAPH_ESTIMATORS = ("isam2", "fixedlag", "swarm-fixedlag")
-"""Graph estimators timed by default. The full-history swarm solvers (``swarm-isam2``,
-``swarm-batch``) and the batch smoother are left out of the default on the full 3600 s
-scenario: a 10-UAV hour in full-history iSAM2 grew past 17 GB of memory (measured), and
-they are timed on request with ``--pipelines``."""
+# The full-history swarm solvers (swarm-isam2, swarm-batch) and the batch smoother are left out
+# of the default on the full 3600 s scenario: a 10-UAV hour in full-history iSAM2 grew past
+# 17 GB of memory (measured); time them on request with --pipelines.
 
 
 def default_pipelines() -> list[str]:
