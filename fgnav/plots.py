@@ -107,7 +107,7 @@ def fig_distances(ds, results, ctx, out: Path):
     if not recs:
         return None
     links = [w for w in (0, 4, 8) if w < ds.n_wingmen]
-    fig, axes = plt.subplots(len(links), 1, figsize=(11, 3 * len(links)), sharex=True)
+    fig, axes = plt.subplots(len(links), 1, figsize=(11, 3 * len(links)))
     axes = np.atleast_1d(axes)
     # Show a window around the first NLOS event of each link, where the processing matters.
     for ax, w in zip(axes, links, strict=True):
@@ -121,10 +121,10 @@ def fig_distances(ds, results, ctx, out: Path):
             ax.plot(t, rec.ranges_used[w, sl], color=color, lw=1.0, label=f"fed to filter: {name}")
         ax.plot(t, ds.truth_range[w, sl], "k--", lw=1.0, label="true distance")
         ax.set_ylabel(f"wingman {w + 1} (m)")
+        ax.set_xlabel("time (s)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
-    axes[0].set_title("Reconstructed vs true distance")
-    axes[-1].set_xlabel("time (s)")
+    axes[0].set_title("Reconstructed vs true distance (around each link's first NLOS event)")
     return _save(fig, out / "distances.png")
 
 
