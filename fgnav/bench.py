@@ -24,6 +24,8 @@ ratio; improved / classic RWGH per-epoch time),
 ``real_time_factors`` (simulated duration / wall time, > 1: faster than real time), machine
 information and ``total_wall_s``. A numba warm-up on a 5 s run comes first (``warmup_s``) so
 the timings are steady-state. A pipeline that raises is recorded with its error; the others run.
+``bench.json`` is rewritten after every stage and pipeline with ``"complete": false`` (a long
+graph benchmark that is killed loses nothing already measured), and ``true`` at the end.
 """
 
 from __future__ import annotations
@@ -152,10 +154,10 @@ def time_rwgh(ds, n_epochs: int = 200, repeat: int = 3) -> dict:
     return out
 
 
-def _run_pipelines(ctx, names: list[str], say) -> dict:
+def _run_pipelines(ctx, names: list[str], say, out: dict, checkpoint) -> dict:
+    """Time ``names`` one after the other on ``ctx``, filling ``out`` (name -> result)."""
     from fgnav.pipelines import get
 
-    out = {}
     duration = float(ctx.ds.t_imu[-1])
     for name in names:
         say(f"pipeline {name}")
@@ -165,6 +167,7 @@ def _run_pipelines(ctx, names: list[str], say) -> dict:
         except Exception as exc:  # recorded; the other pipelines still run
             out[name] = {"status": "failed", "wall_s": time.perf_counter() - t0,
                          "error": _error(exc)}
+            checkpoint()
             continue
         wall = time.perf_counter() - t0
         out[name] = {
@@ -175,11 +178,12 @@ def _run_pipelines(ctx, names: list[str], say) -> dict:
                                "host_rmse_3d_m": ctx.metrics(r.host)["rmse_3d_m"]}
                       for r in results},
         }
+        checkpoint()
     return out
 
 
 def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int = 200,
-              progress=None) -> dict:
+              progress=None, checkpoint=None) -> dict:
     """Run every benchmark on ``scenario``; returns the ``bench.json`` document.
 
     Parameters
@@ -190,6 +194,8 @@ def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int 
     rwgh_epochs : int
         UWB epochs for the RWGH timing.
     progress : callable(str), optional
+    checkpoint : callable(dict), optional
+        Called with the document so far (``"complete": False``) after every stage.
     """
     from fgnav.pipelines import REGISTRY, RunContext, resolve_names
     from fgnav.scenario import load_scenario, scenario_to_dict
@@ -197,13 +203,20 @@ def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int 
 
     say = progress or (lambda _msg: None)
     t_total = time.perf_counter()
+
+    def save() -> None:
+        if checkpoint is not None:
+            doc["total_wall_s"] = time.perf_counter() - t_total
+            checkpoint(doc)
+
     resolve_names("all")  # registers the plugins' pipelines
     names = default_pipelines() if pipelines is None else list(pipelines)
     ekf_names = [n for n in names if REGISTRY[n].estimator in EKF_ESTIMATORS]
     graph_names = [n for n in names if REGISTRY[n].estimator not in EKF_ESTIMATORS]
     duration = float(scenario.duration_s)
-    doc: dict = {"format": "fgnav-bench/1", "scenario": scenario_to_dict(scenario),
-                 "duration_s": duration, "machine": machine_info()}
+    doc: dict = {"format": "fgnav-bench/1", "complete": False,
+                 "scenario": scenario_to_dict(scenario), "duration_s": duration,
+                 "machine": machine_info(), "pipelines_requested": names}
 
     say("warm-up (numba JIT cache) on a 5 s run")
     t0 = time.perf_counter()
@@ -229,19 +242,23 @@ def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int 
         "imu_samples_per_uav": int(ds.t_imu.size),
         "n_uavs": int(ds.n_uavs),
     }
+    save()
 
     ctx = RunContext(ds)
     say("wingmen TC filters (shared)")
     t0 = time.perf_counter()
     ctx.wingmen  # noqa: B018 - runs the shared wingmen filters once, timed here
     doc["wingmen_ekf"] = {"wall_s": time.perf_counter() - t0, "n_wingmen": int(ds.n_wingmen)}
-    doc["pipelines"] = _run_pipelines(ctx, ekf_names, say)
+    doc["pipelines"] = {}
+    _run_pipelines(ctx, ekf_names, say, doc["pipelines"], save)
 
     say(f"RWGH classic vs improved on {rwgh_epochs} epochs")
     doc["rwgh"] = time_rwgh(ds, rwgh_epochs)
+    save()
 
     if graph_names:
-        doc["graph"] = {"status": "ok", "pipelines": _run_pipelines(ctx, graph_names, say)}
+        doc["graph"] = {"status": "ok", "pipelines": {}}
+        _run_pipelines(ctx, graph_names, say, doc["graph"]["pipelines"], save)
     else:
         doc["graph"] = {"status": "skipped",
                         "reason": "no graph pipelines (isam2:*, batch:*, ...) registered in"
@@ -252,6 +269,7 @@ def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int 
     doc["ratios"] = _ratios(doc)
     doc["real_time_factors"] = _real_time_factors(doc)
     doc["total_wall_s"] = time.perf_counter() - t_total
+    doc["complete"] = True
     return doc
 
 
@@ -339,9 +357,14 @@ def main_bench(args) -> int:
     say = _stderr_progress(not args.quiet)
     scenario = _load(args)  # default thesis_8sats
     names = resolve_names(args.pipelines) if args.pipelines else None
-    doc = run_bench(scenario, pipelines=names, rwgh_epochs=args.rwgh_epochs, progress=say)
     out = Path(args.out)
-    write_atomic(out, json.dumps(jsonable(doc), indent=1, allow_nan=False) + "\n")
+
+    def write(doc: dict) -> None:
+        write_atomic(out, json.dumps(jsonable(doc), indent=1, allow_nan=False) + "\n")
+
+    doc = run_bench(scenario, pipelines=names, rwgh_epochs=args.rwgh_epochs, progress=say,
+                    checkpoint=write)
+    write(doc)
     print(format_summary(doc))
     print(f"wrote {out}")
     return 0

@@ -293,7 +293,7 @@ def test_bench_writes_bench_json(tmp_path, capsys):
     assert main(["bench", "quick", "--duration", "70", "--pipelines",
                  "tc:none,ekf:none,ekf:irwgh", "--rwgh-epochs", "5", "-q", "-o", str(out)]) == 0
     doc = json.loads(out.read_text())
-    assert doc["duration_s"] == 70.0 and doc["total_wall_s"] > 0
+    assert doc["complete"] is True and doc["duration_s"] == 70.0 and doc["total_wall_s"] > 0
     assert doc["machine"]["cpu_count"] >= 1 and doc["machine"]["numpy"] == np.__version__
     assert set(doc["simulate"]["stages_s"]) >= {"GNSS", "UWB"}
     assert {n: p["status"] for n, p in doc["pipelines"].items()} == {
