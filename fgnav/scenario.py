@@ -506,7 +506,8 @@ def resolve_scenario_path(name_or_path: str | Path) -> Path:
     for cand in (SCENARIO_DIR / p.name, SCENARIO_DIR / f"{p.name}.toml"):
         if cand.is_file():
             return cand
-    shipped = ", ".join(sorted(x.stem for x in SCENARIO_DIR.glob("*.toml")))
+    shipped = ", ".join(sorted(x.stem for x in SCENARIO_DIR.glob("*.toml")
+                               if not x.stem.startswith("sweep_")))
     raise ScenarioError("scenario", f"no file '{name_or_path}' (shipped scenarios: {shipped})")
 
 

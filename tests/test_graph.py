@@ -181,3 +181,14 @@ def test_regression_best_graph_beats_thesis_ekf_on_quick(seed):
         rmse[name] = ctx.metrics(get(name).run(ctx)[0].host)["rmse_3d_m"]
     best_ekf = min(rmse["ekf:none"], rmse["ekf:detect"], rmse["ekf:irwgh"])
     assert rmse["isam2:flag"] < best_ekf, rmse
+
+
+def test_batch_gnc_runs_and_rejects_nlos():
+    """GNC (batch) on raw ranges: the graph holds non-noise-model clock factors, which GNC must
+    be told to accept; the result is far below the raw-range EKF's error."""
+    ds = simulate(load_scenario("quick", duration_s=90.0))
+    ctx = RunContext(ds)
+    gnc = get("batch:gnc").run(ctx)
+    assert [r.mode for r in gnc] == ["smoothed"]
+    raw = ctx.metrics(get("ekf:none").run(ctx)[0].host)["rmse_3d_m"]
+    assert ctx.metrics(gnc[0].host)["rmse_3d_m"] < 0.1 * raw

@@ -358,6 +358,9 @@ class _Builder:
             lm.setMaxIterations(20)
             gp = gtsam.GncLMParams(lm)
             gp.setKnownInliers(inliers)
+            # The clock factors are LinearContainerFactors (no noise model); they are known
+            # inliers anyway, so GNC may carry them unweighted.
+            gp.setAllowNonNoiseModelFactors(True)
             gp.setMaxIterations(20)
             opt = gtsam.GncLMOptimizer(graph, init, gp)
             result = opt.optimize()
