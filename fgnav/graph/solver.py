@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from fgnav import geodesy
 from fgnav.dataset import Dataset
 from fgnav.graph import keys as K
 from fgnav.graph import model
@@ -321,8 +322,6 @@ class _Builder:
         R_et = self.frame.R_et
         ecef = self.frame.to_e(pos_t)
         cov_e = R_et @ cov_t @ R_et.T
-        from fgnav import geodesy
-
         lla = geodesy.ecef_to_lla(ecef)
         R_nt = np.swapaxes(self.frame.R_tn(lla), -1, -2)
         vel_n = np.einsum("nij,nj->ni", R_nt, vel_t)
