@@ -331,7 +331,10 @@ class GraphSection:
                             lo_open=True)
     kernel_width: float = _f(0.0, "robust kernel width in sigmas (0: the kernel's default)",
                              lo=0.0)
-    fixed_lag_s: float = _f(10.0, "fixed-lag smoother lag [s]", lo=0.0, lo_open=True)
+    fixed_lag_s: float = _f(10.0, "fixed-lag smoother lag [s]; history kept by the sliding "
+                            "window at a re-anchoring", lo=0.0, lo_open=True)
+    window_s: float = _f(30.0, "sliding-window iSAM2: period of its anchors [s]", lo=0.0,
+                         lo_open=True)
     factorization: str = _f("CHOLESKY", "iSAM2 factorization", choices=("CHOLESKY", "QR"))
     relinearize_skip: int = _f(10, "iSAM2 relinearizeSkip", lo=1)
     clock_sd_floor_s: float = _f(1e-8, "floor of the clock second-difference sigma [s]",

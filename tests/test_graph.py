@@ -192,3 +192,54 @@ def test_batch_gnc_runs_and_rejects_nlos():
     assert [r.mode for r in gnc] == ["smoothed"]
     raw = ctx.metrics(get("ekf:none").run(ctx)[0].host)["rmse_3d_m"]
     assert ctx.metrics(gnc[0].host)["rmse_3d_m"] < 0.1 * raw
+
+
+@pytest.fixture(scope="module")
+def quick_ds():
+    return simulate(load_scenario("quick", duration_s=90.0, seed=3))
+
+
+def test_gaussian_ranges_merge_into_one_factor_per_link_and_keyframe(quick_ds):
+    """Cleaned (Gaussian) ranges: the samples of one link at one keyframe become one factor,
+    and the solution is that of one factor per sample (a Huber kernel 1e6 sigmas wide keeps
+    them separate and is Gaussian)."""
+    ds = quick_ds
+    ctx = RunContext(ds)
+    ranges = np.where(ds.uwb_nlos, np.nan, ds.uwb_range)
+    merged = run_graph(ds, GraphConfig(), "host", wingmen=ctx.wingmen, ranges=ranges)
+    single = run_graph(ds, GraphConfig(kernel="huber", kernel_width=1e6), "host",
+                       wingmen=ctx.wingmen, ranges=ranges)
+    assert merged.info["uwb_samples"] == single.info["uwb_samples"] > 0
+    n_uwb_single = single.info["factors"] - merged.info["factors"]
+    assert n_uwb_single > 0.8 * single.info["uwb_samples"]  # ~9 of 10 samples merged away
+    for a, b in ((merged.causal[0], single.causal[0]), (merged.smoothed[0], single.smoothed[0])):
+        assert np.max(np.linalg.norm(a.ecef - b.ecef, axis=-1)) < 1e-3
+
+
+@pytest.mark.parametrize("mode", ["host", "swarm"])
+def test_sliding_window_isam2_follows_full_isam2(quick_ds, mode):
+    """The sliding-window iSAM2 re-anchored on marginal priors (window 20 s, lag 5 s) follows
+    the causal solution of the full-history iSAM2. They differ by the linearisation points the
+    marginals freeze (and by the window's fresh linearisation at each re-anchoring), measured
+    after 30 s: 1-5 cm on the host's 0.35 m error in the host graph, 2-14 cm on the 0.5-1.2 m
+    errors of the swarm's wingmen (still converging when the first anchor is taken at 20 s),
+    with no bias either way in RMSE."""
+    ds = quick_ds
+    ctx = RunContext(ds)
+    ranges = np.where(ds.uwb_nlos, np.nan, ds.uwb_range)
+    wingmen = ctx.wingmen if mode == "host" else None
+    full = run_graph(ds, GraphConfig(), mode, wingmen=wingmen, ranges=ranges)
+    slid = run_graph(ds, GraphConfig(solver="sliding", window_s=20.0, fixed_lag_s=5.0), mode,
+                     wingmen=wingmen, ranges=ranges)
+    assert slid.info["reanchors"] == 4 and not slid.info["failures"]
+    assert slid.smoothed is None
+    tol = 0.15 if mode == "host" else 0.25
+    e_full, e_slid = [], []
+    for a, b in zip(full.causal, slid.causal, strict=True):
+        sel = a.t >= 30.0
+        d = np.linalg.norm(a.ecef[sel] - b.ecef[sel], axis=-1)
+        e_full.append(position_metrics(a, ds, warmup_s=30.0).rmse_3d_m)
+        e_slid.append(position_metrics(b, ds, warmup_s=30.0).rmse_3d_m)
+        assert np.sqrt(np.mean(d**2)) < tol * e_full[-1], (a.uav, np.sqrt(np.mean(d**2)))
+        assert np.all(np.isfinite(b.cov_ecef[5:]))
+    assert np.mean(e_slid) == pytest.approx(np.mean(e_full), rel=0.05)

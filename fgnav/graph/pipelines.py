@@ -40,6 +40,7 @@ def graph_config(ctx: RunContext, solver: str, nlos: str) -> GraphConfig:
         solver=solver,
         batch_optimizer="gnc" if nlos == "gnc" else "lm",
         fixed_lag_s=g.fixed_lag_s,
+        window_s=g.window_s,
         factorization=g.factorization,
         relinearize_skip=g.relinearize_skip,
         kernel=nlos if nlos in ROBUST else None,
@@ -107,9 +108,12 @@ def _runner(estimator: str, nlos: str):
 _DESCR = {
     "isam2": "host-centric GTSAM graph (wingman Point3 priors + RangeFactor3D), iSAM2",
     "fixedlag": "host-centric GTSAM graph, IncrementalFixedLagSmoother (causal)",
+    "sliding": "host-centric GTSAM graph, iSAM2 over a sliding window re-anchored on a "
+               "marginal prior (causal)",
     "batch": "host-centric GTSAM graph, Levenberg-Marquardt over the whole run (smoothed)",
     "swarm-isam2": "joint swarm graph (RangeFactorPose3 between UAV poses), iSAM2",
     "swarm-fixedlag": "joint swarm graph, IncrementalFixedLagSmoother (causal)",
+    "swarm-sliding": "joint swarm graph, sliding-window iSAM2 (causal)",
     "swarm-batch": "joint swarm graph, Levenberg-Marquardt over the whole run (smoothed)",
 }
 

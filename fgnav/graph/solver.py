@@ -23,8 +23,11 @@ Cooperation:
 UWB epochs between keyframes (rule): every UWB sample j in (t_{k-1}, t_k] becomes its own range
 factor at keyframe k, its range moved to t_k by the predicted change of the distance,
 ``r_j + (d_hat(t_k) - d_hat(t_j))``, with ``d_hat`` from the IMU prediction of the host (and of
-the wingman in the swarm graph, or its shared solution in the host graph). So the NLOS handling
-(robust kernels included) still acts on every UWB sample.
+the wingman in the swarm graph, or its shared solution in the host graph). With a robust kernel
+each such sample is its own range factor, so the kernel acts on every UWB sample. With Gaussian
+ranges (cleaned, flagged, oracle) the samples of one link at one keyframe share one measurement
+function, and their inverse-variance mean is added as a single factor: exactly the same cost up to
+a constant, with a tenth of the factors (the NLOS processing has already seen every sample).
 
 Failures: an ``IndeterminantLinearSystemException`` (a ``RuntimeError`` in Python) or a
 diverging update (position jump > ``max_jump_m`` from the IMU prediction) is recorded with its
@@ -61,13 +64,18 @@ class GraphConfig:
     keyframe_hz : float
         Keyframe rate [Hz]; a multiple of the GNSS rate and a divisor of the UWB rate.
     solver : str
-        ``"isam2"`` (full history), ``"fixedlag"`` (``IncrementalFixedLagSmoother``) or
-        ``"batch"`` (iSAM2 causal pass, then LM or GNC over everything).
+        ``"isam2"`` (full history), ``"fixedlag"`` (``IncrementalFixedLagSmoother``),
+        ``"sliding"`` (iSAM2 over a sliding window re-anchored on a marginal prior, see
+        ``_Builder._reanchor``) or ``"batch"`` (iSAM2 causal pass, then LM or GNC over
+        everything).
     batch_optimizer : str
         ``"lm"`` or ``"gnc"`` (``GncLMOptimizer``; UWB factors Gaussian, the others known
         inliers).
     fixed_lag_s : float
-        Lag of the fixed-lag smoother [s].
+        Lag of the fixed-lag smoother [s]; for ``"sliding"`` the history kept at a re-anchoring.
+    window_s : float
+        ``"sliding"``: period of the anchors [s] (the iSAM2 history then spans between
+        ``fixed_lag_s`` and ``fixed_lag_s + window_s``).
     factorization : str
         ``"CHOLESKY"`` (fast) or ``"QR"``; failures are retried with QR anyway.
     relinearize_skip, relinearize_threshold, wildfire : iSAM2 settings.
@@ -103,6 +111,7 @@ class GraphConfig:
     solver: str = "isam2"
     batch_optimizer: str = "lm"
     fixed_lag_s: float = 10.0
+    window_s: float = 30.0
     factorization: str = "CHOLESKY"
     relinearize_skip: int = 10
     relinearize_threshold: float = 1.0
@@ -115,6 +124,10 @@ class GraphConfig:
     covariance: bool = True
     clock_sd_floor_s: float = 1e-8
     wingman_error_tau_s: float = 60.0
+
+
+RANGE_VAR_FLOOR_M2 = 1e-6
+"""Floor of a range factor's variance [m^2] (sigma 1 mm): keeps noise-free ranges finite."""
 
 
 class GraphFailure(RuntimeError):
@@ -185,10 +198,18 @@ class _Builder:
         self.est = {}  # uav -> (pose, vel, bias, clk, clk_prev)
         self.solver = None
         self.n_factors = 0
+        self.n_uwb_samples = 0
         self.t_update = []
+        self.t_cov = []
         self.timestamps = {}
         self._noise_cache = {}
         self.last_point = {}  # wingman uav -> (keyframe, shared position) of its last point
+        # Sliding window: marginal priors taken at anchor keyframes, waiting to be used.
+        self.anchor = None  # (keyframe a, prior factors) the current iSAM2 starts from
+        self.pending = {}  # anchor keyframe -> prior factors
+        self.n_reanchors = 0
+        self.period_kf = max(1, int(round(cfg.window_s / self.kf_dt)))
+        self.lag_kf = max(1, int(round(cfg.fixed_lag_s / self.kf_dt)))
 
     # -- solver --------------------------------------------------------------------------------
     def _params(self, factorization=None):
@@ -237,6 +258,99 @@ class _Builder:
     def _estimate(self, getter: str, key):
         return getattr(self.solver, getter)(key)
 
+    # -- sliding window ------------------------------------------------------------------
+    def _boundary_keys(self, a: int) -> list[int]:
+        """The variables that factors after keyframe ``a`` share with those up to ``a``: every
+        UAV's pose, velocity, bias and clock at ``a``, the clock at ``a - 1`` (second
+        differences) and the wingman points of ``a`` whose chains continue."""
+        keys = []
+        for u in self.uavs:
+            keys += [K.pose_key(u, a), K.vel_key(u, a), K.bias_key(u, a), K.clock_key(u, a)]
+            if a >= 1:
+                keys.append(K.clock_key(u, a - 1))
+        keys += [K.point_key(w, a) for w, (kk, _) in self.last_point.items() if kk == a]
+        return keys
+
+    def _slide(self, k: int) -> None:
+        """Sliding-window iSAM2 (``solver = "sliding"``), called after the update at ``k``.
+
+        Every ``window_s`` the joint marginal of the boundary variables at the newest keyframe
+        ``a = k`` is taken from the Bayes tree (``ISAM2.joint``): right after the update at
+        ``a`` it holds exactly the information of the factors up to ``a``, linearised at the
+        current linearisation point. ``fixed_lag_s`` later (at ``k = a + lag``) a fresh iSAM2
+        is started from that marginal (``LinearContainerFactor`` s, linearisation points
+        fixed) and the factors after ``a``, so the history stays between ``fixed_lag_s`` and
+        ``fixed_lag_s + window_s`` and no factor is counted twice. Causal estimates are those
+        read after each update, as for ``isam2``. A marginal gtsam cannot compute is skipped
+        (the window grows until the next anchor).
+        """
+        if k > 0 and k % self.period_kf == 0:
+            keys = self._boundary_keys(k)
+            try:
+                joint = self.solver.joint(keys)
+            except RuntimeError as exc:
+                self.failures.append({"t_s": float(self.ds.t_imu[self.kf_idx[k]]),
+                                      "kind": "anchor marginal",
+                                      "key": _key_from_message(str(exc)),
+                                      "message": " ".join(str(exc).split())[:300],
+                                      "recovery": "anchor skipped"})
+            else:
+                theta = _subset_values(self.solver.getLinearizationPoint(), keys)
+                self.pending[k] = [gtsam.LinearContainerFactor(joint.at(i), theta)
+                                   for i in range(joint.size()) if joint.at(i) is not None]
+        a = k - self.lag_kf
+        if a in self.pending:
+            self._reanchor(k, a, self.pending.pop(a))
+
+    def _reanchor(self, k: int, a: int, prior: list) -> None:
+        graph = gtsam.NonlinearFactorGraph()
+        for f in prior:
+            graph.add(f)
+        for kk in range(a + 1, k + 1):
+            for f, _ in self.factors_by_kf[kk]:
+                graph.add(f)
+        vals = _subset_values(self.solver.calculateEstimate(), graph.keyVector())
+        solver = self._new_solver()
+        solver.update(graph, vals)
+        self.solver = solver
+        self.anchor = (a, prior)
+        self.n_reanchors += 1
+        # The Python copies before the anchor are no longer needed, even by a rebuild.
+        for kk in range(a + 1):
+            self.factors_by_kf[kk] = None
+        drop = [key for key in self.values.keys()
+                if gtsam.LabeledSymbol(key).index() < a - 1]
+        for key in drop:
+            self.values.erase(key)
+
+    def _position_covariances(self, k: int, out_cov) -> None:
+        """Tangent-frame position covariance of every UAV's newest pose into ``out_cov[:, k]``
+        (NaN where gtsam cannot compute it).
+
+        One ``jointMarginalCovariance`` over all the UAVs' newest poses costs about a quarter
+        of one ``marginalCovariance`` per UAV in the 10-UAV swarm (14.7 vs 55.8 ms per keyframe,
+        120 s of thesis_8sats, identical values); the diagonal blocks are the marginals.
+        """
+        keys = [K.pose_key(u, k) for u in self.uavs]
+        isam = self.solver.getISAM2() if self.cfg.solver == "fixedlag" else self.solver
+        blocks: list = [None] * len(keys)
+        try:
+            if len(keys) == 1:
+                blocks[0] = isam.marginalCovariance(keys[0])
+            else:
+                jm = isam.jointMarginalCovariance(keys)
+                blocks = [jm.at(key, key) for key in keys]
+        except RuntimeError:
+            for j, key in enumerate(keys):
+                try:
+                    blocks[j] = isam.marginalCovariance(key)
+                except RuntimeError:
+                    pass
+        for j, (u, P) in enumerate(zip(self.uavs, blocks, strict=True)):
+            if P is not None:
+                R = self.est[u][0].rotation().matrix()
+                out_cov[j, k] = R @ P[3:, 3:] @ R.T
+
     def _rebuild(self, k: int, drop_measurements: bool):
         """A fresh QR solver fed with the whole history (fixed-lag: the lag window)."""
         self.solver = self._new_solver("QR")
@@ -244,9 +358,14 @@ class _Builder:
         t_min = self.ds.t_imu[self.kf_idx[k]] - (self.cfg.fixed_lag_s if self.cfg.solver
                                                  == "fixedlag" else np.inf)
         stamps = {}
+        first = 0
+        if self.anchor is not None:  # sliding: the anchor's prior and the factors after it
+            first = self.anchor[0] + 1
+            for f in self.anchor[1]:
+                graph.add(f)
         for kk, fl in enumerate(self.factors_by_kf):
             t_kk = self.ds.t_imu[self.kf_idx[kk]]
-            if fl is None or t_kk < t_min - self.kf_dt:
+            if fl is None or kk < first or t_kk < t_min - self.kf_dt:
                 continue
             for f, kind in fl:
                 if drop_measurements and kk == k and kind in ("gnss", "uwb"):
@@ -292,13 +411,14 @@ class _Builder:
                 self.est[u] = (pose, vel, bias, clk)
                 out_pos[j, k] = pose.translation()
                 out_vel[j, k] = vel
-                if self.cfg.covariance:
-                    try:
-                        P = self.solver.marginalCovariance(K.pose_key(u, k))
-                        R = pose.rotation().matrix()
-                        out_cov[j, k] = R @ P[3:, 3:] @ R.T
-                    except RuntimeError:
-                        pass
+            if self.cfg.covariance:
+                t0 = time.perf_counter()
+                self._position_covariances(k, out_cov)
+                self.t_cov.append(time.perf_counter() - t0)
+            if self.cfg.solver == "sliding":
+                t0 = time.perf_counter()
+                self._slide(k)
+                self.t_update[-1] += time.perf_counter() - t0
         runtime = time.perf_counter() - t_start
         t_kf = ds.t_imu[self.kf_idx]
         causal = [self._solution(u, t_kf, out_pos[j], out_vel[j], out_cov[j], "causal")
@@ -306,12 +426,16 @@ class _Builder:
         info = {
             "keyframes": int(nk),
             "factors": int(self.n_factors),
+            "uwb_samples": int(self.n_uwb_samples),
             "runtime_s": runtime,
             "update_ms_mean": 1e3 * float(np.mean(self.t_update)),
             "update_ms_p95": 1e3 * float(np.percentile(self.t_update, 95)),
+            "covariance_ms_mean": 1e3 * float(np.mean(self.t_cov)) if self.t_cov else 0.0,
             "failures": self.failures,
         }
         smoothed = None
+        if self.cfg.solver == "sliding":
+            info["reanchors"] = self.n_reanchors
         if self.cfg.solver in ("isam2", "batch"):
             smoothed = self._smoothed(t_kf)
         for s in causal + (smoothed or []):
@@ -491,7 +615,7 @@ class _Builder:
         key = round(var, 12)
         nm = self._noise_cache.get(key)
         if nm is None:
-            nm = model.range_noise(max(np.sqrt(var), 1e-3), self.cfg.kernel,
+            nm = model.range_noise(np.sqrt(var), self.cfg.kernel,
                                    self.cfg.kernel_width)
             if len(self._noise_cache) < 4096:
                 self._noise_cache[key] = nm
@@ -600,19 +724,29 @@ class _Builder:
                     return track[w_uav][int(self.uwb_idx[m])]
             p_h_k = pred[0].position()
             d_k = float(np.linalg.norm(p_h_k - p_w_k))
+            r_c, var = [], []
             for jj in np.flatnonzero(ok):
                 m = int(uwb_here[jj])
                 im = int(self.uwb_idx[m])
                 p_h = track[0].get(im, p_h_k)
                 d_j = float(np.linalg.norm(p_h - wing_pos(m)))
-                r_c = float(r[jj]) + (d_k - d_j)
-                var = self.sigma_uwb**2 + (0.0 if self.extra_var is None
-                                           else float(self.extra_var[i, m]))
-                noise = self._range_noise(var)
+                r_c.append(float(r[jj]) + (d_k - d_j))
+                var.append(max(self.sigma_uwb**2 + (0.0 if self.extra_var is None
+                                                    else float(self.extra_var[i, m])),
+                               RANGE_VAR_FLOOR_M2))
+            self.n_uwb_samples += len(r_c)
+            if self.cfg.kernel is None and len(r_c) > 1:
+                # Gaussian ranges sharing one measurement function: their sum of squares is
+                # that of the inverse-variance mean with variance 1 / sum(1 / var_j), plus a
+                # constant -- one factor, the same solution, a tenth of the factors.
+                w = 1.0 / np.asarray(var)
+                r_c, var = [float(np.dot(w, r_c) / w.sum())], [float(1.0 / w.sum())]
+            for r_j, var_j in zip(r_c, var, strict=True):
+                noise = self._range_noise(var_j)
                 if self.mode == "host":
-                    add(gtsam.RangeFactor3D(K.pose_key(0, k), other_key, r_c, noise), "uwb")
+                    add(gtsam.RangeFactor3D(K.pose_key(0, k), other_key, r_j, noise), "uwb")
                 else:
-                    add(gtsam.RangeFactorPose3(K.pose_key(0, k), other_key, r_c, noise), "uwb")
+                    add(gtsam.RangeFactorPose3(K.pose_key(0, k), other_key, r_j, noise), "uwb")
 
 
 class _Diverged(Exception):
