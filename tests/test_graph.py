@@ -90,12 +90,27 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
     # constant-drift) clock: zero, with a sigma of 1 ps it would show any mismatch.
     b = ds.truth_clock_bias_s[u]
     ks = [K.clock_key(u, 10 + j) for j in range(3)]
-    fc = model.linear_clock_factor(ks, [1.0, -2.0, 1.0], 1e-12)
     vals_c = gtsam.Values()
     for j, key in enumerate(ks):
         vals_c.insert(key, float(b[e - 2 + j]))
-    assert fc.error(vals_c) < 1e-3
+    lin = gtsam.Values()  # the factor is linear: any linearisation point gives the same error
+    for key in ks:
+        lin.insert(key, 1e-3)
+    for at in (vals_c, lin):
+        assert model.linear_clock_factor(ks, [1.0, -2.0, 1.0], 1e-12, at).error(vals_c) < 1e-3
     assert C_M_PER_S * abs(b[e] - 2 * b[e - 1] + b[e - 2]) < 1e-6
+
+
+def test_keys_are_gtsam_labeled_symbols():
+    for c, fn in zip(K.TYPE_CHARS, (K.pose_key, K.vel_key, K.bias_key, K.clock_key,
+                                    K.point_key), strict=True):
+        for u, k in ((0, 0), (9, 3599), (25, 2**40 + 7)):
+            assert fn(u, k) == gtsam.LabeledSymbol(ord(c), ord("a") + u, k).key()
+            assert K.describe_key(fn(u, k)) == f"{c}[uav {u}, k {k}]"
+    with pytest.raises(ValueError):
+        K.pose_key(26, 0)
+    with pytest.raises(ValueError):
+        K.pose_key(0, -1)
 
 
 def test_noise_free_graph_reproduces_truth(noise_free_ds):

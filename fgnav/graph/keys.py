@@ -22,10 +22,17 @@ TYPE_CHARS = ("x", "v", "b", "c", "l")
 _BASE = ord("a")
 
 
+_INDEX_BITS = 48  # gtsam's LabeledSymbol layout: type char (8 bits), label (8), index (48)
+
+
 def _key(c: str, uav: int, k: int) -> int:
+    """``gtsam.LabeledSymbol(c, 'a' + uav, k).key()``, computed without a gtsam call (the
+    graphs build ~400 keys per keyframe; tests check the two agree)."""
     if not 0 <= uav < 26:
         raise ValueError(f"UAV index {uav} outside 0..25")
-    return gtsam.LabeledSymbol(ord(c), _BASE + uav, k).key()
+    if not 0 <= k < 1 << _INDEX_BITS:
+        raise ValueError(f"keyframe index {k} outside 0..2^48")
+    return (ord(c) << (_INDEX_BITS + 8)) | ((_BASE + uav) << _INDEX_BITS) | k
 
 
 def pose_key(uav: int, k: int) -> int:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import gtsam
 import numpy as np
@@ -76,7 +76,7 @@ class TangentFrame:
         lla = geodesy.ecef_to_lla(self.to_e(p_t))
         g_t = self.R_tn(lla) @ geodesy.gravity_n(lla)
         w = self.omega_t
-        return g_t + np.cross(w, np.cross(w, p_t))
+        return g_t + w * (w @ p_t) - p_t * (w @ w)  # w x (w x p)
 
     def nav_state(self, lla, v_n, C_nb) -> gtsam.NavState:
         """A NavState in the tangent frame from geodetic position, local-ENU velocity and
@@ -197,18 +197,24 @@ def clock_second_difference_sd_s(s: Scenario, dt_s: float) -> float:
     return max(math.sqrt(var), 1e-12)
 
 
-def linear_clock_factor(keys, coeffs, sd: float):
+def linear_clock_factor(keys, coeffs, sd: float, lin: gtsam.Values):
     """A linear factor sum_i coeffs[i] x_i ~ N(0, sd^2) on double keys, in C++.
 
-    ``LinearContainerFactor`` over a ``JacobianFactor`` linearised at x = 0: the model is linear,
-    so the linearisation point does not matter and no Python callback runs in the solver.
+    ``LinearContainerFactor`` over a ``JacobianFactor`` linearised at the values ``lin`` holds
+    for ``keys`` (any point: the model is linear; ``lin`` may hold other keys too), so no
+    Python callback runs in the solver and no Python float is inserted into a ``Values``
+    (that costs ~30 us per value in the wrapper, against ~1 us to read one).
     """
-    lin = gtsam.Values()
-    for k in keys:
-        lin.insert(k, 0.0)
-    model = gtsam.noiseModel.Diagonal.Sigmas(np.array([sd]))
+    coeffs = [float(c) for c in coeffs]
+    x0 = sum(c * lin.atDouble(k) for k, c in zip(keys, coeffs, strict=True))
     args = []
     for k, c in zip(keys, coeffs, strict=True):
-        args += [k, np.array([[float(c)]])]
-    jf = gtsam.JacobianFactor(*args, np.zeros(1), model)
+        args += [k, np.array([[c]])]
+    # error = A (x - x0) - b with b = -A x0, i.e. sum_i c_i x_i, whitened by sd.
+    jf = gtsam.JacobianFactor(*args, np.array([-x0]), _sigma1(sd))
     return gtsam.LinearContainerFactor(jf, lin)
+
+
+@lru_cache(maxsize=64)
+def _sigma1(sd: float):
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([sd]))

@@ -195,7 +195,8 @@ class _Builder:
         self.factors_by_kf: list[list] = []
         self.values = gtsam.Values()  # every value ever inserted (latest estimates on rebuild)
         self.failures: list[dict] = []
-        self.est = {}  # uav -> (pose, vel, bias, clk, clk_prev)
+        self.est = {}  # uav -> (pose, vel, bias, clk)
+        self.newest_pose = {}  # uav -> pose of the newest keyframe, after its update
         self.solver = None
         self.n_factors = 0
         self.n_uwb_samples = 0
@@ -397,14 +398,13 @@ class _Builder:
                     self.timestamps[key] = tk
             self.factors_by_kf.append(list(zip([graph.at(i) for i in range(graph.size())],
                                                kinds, strict=True)))
-            self.values.insert(vals)
             if self.cfg.solver == "fixedlag":
                 self._forget_before(k)
             t0 = time.perf_counter()
             self._solve_keyframe(k, graph, vals, stamps, pred)
             self.t_update.append(time.perf_counter() - t0)
             for j, u in enumerate(self.uavs):
-                pose = self._estimate("calculateEstimatePose3", K.pose_key(u, k))
+                pose = self.newest_pose[u]  # read by _solve_keyframe's divergence check
                 vel = self._estimate("calculateEstimateVector", K.vel_key(u, k))
                 bias = self._estimate("calculateEstimateConstantBias", K.bias_key(u, k))
                 clk = self._estimate("calculateEstimateDouble", K.clock_key(u, k))
@@ -524,10 +524,13 @@ class _Builder:
                            f"{self.failures[-1]['message']}")
 
     def _jump(self, k, pred) -> float:
+        """Largest distance of a newest position from its IMU prediction [m]; keeps the poses
+        read in ``self.newest_pose`` (the run reads them once per keyframe)."""
         worst = 0.0
         for u in self.uavs:
-            p = self._estimate("calculateEstimatePose3", K.pose_key(u, k)).translation()
-            worst = max(worst, float(np.linalg.norm(p - pred[u].position())))
+            pose = self._estimate("calculateEstimatePose3", K.pose_key(u, k))
+            self.newest_pose[u] = pose
+            worst = max(worst, float(np.linalg.norm(pose.translation() - pred[u].position())))
         return worst
 
     def _build_keyframe(self, k):
@@ -543,6 +546,7 @@ class _Builder:
         ik = int(self.kf_idx[k])
         pred = {}
         host_track = {}  # uav -> {imu index: predicted tangent position}
+        clock = []  # (keys, coefficients, sigma) of this keyframe's linear clock factors
         uwb_here = np.flatnonzero(self.kf_uwb == k)
         uwb_idx = set(int(self.uwb_idx[j]) for j in uwb_here)
         for u in self.uavs:
@@ -588,14 +592,12 @@ class _Builder:
                                             K.bias_key(u, k - 1), bk, pim), "imu")
                 ck1 = K.clock_key(u, k - 1)
                 if k == 1:
-                    add(model.linear_clock_factor(
-                        [ck1, ck], [-1.0, 1.0],
-                        max(s.gnss.clock_drift_init_sd, 1e-12) * self.kf_dt), "clock")
+                    clock.append(([ck1, ck], [-1.0, 1.0],
+                                  max(s.gnss.clock_drift_init_sd, 1e-12) * self.kf_dt))
                     clk_pred = clk
                 else:
-                    ck2 = K.clock_key(u, k - 2)
-                    add(model.linear_clock_factor([ck2, ck1, ck], [1.0, -2.0, 1.0],
-                                                  self.clk2_sd), "clock")
+                    clock.append(([K.clock_key(u, k - 2), ck1, ck], [1.0, -2.0, 1.0],
+                                  self.clk2_sd))
                     clk_pred = 2 * clk - self.est_prev_clk.get(u, clk)
                 vals.insert(xk, nxt.pose())
                 vals.insert(vk, nxt.velocity())
@@ -607,6 +609,9 @@ class _Builder:
         else:
             self.est_prev_clk = {}
         self._uwb_factors(k, uwb_here, host_track, pred, add, vals)
+        self.values.insert(vals)
+        for keys, coeffs, sd in clock:  # linearised at the values they hold (no Python floats)
+            add(model.linear_clock_factor(keys, coeffs, sd, self.values), "clock")
         self.n_factors += graph.size()
         return graph, vals, kinds, pred
 
