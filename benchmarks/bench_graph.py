@@ -24,7 +24,7 @@ def main() -> None:
     ap.add_argument("--scenario", default="thesis_8sats")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--pipelines", default="isam2:acauchy,isam2:flag")
-    ap.add_argument("--swarm", default="swarm-fixedlag:acauchy",
+    ap.add_argument("--swarm", default="swarm-sliding:acauchy,swarm-sliding:irwgh",
                     help="swarm pipelines to time ('' to skip)")
     args = ap.parse_args()
     s = load_scenario(args.scenario, duration_s=args.duration)

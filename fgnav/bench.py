@@ -48,12 +48,13 @@ __all__ = ["machine_info", "time_rwgh", "default_pipelines", "run_bench", "forma
 EKF_ESTIMATORS = ("tc", "ekf")
 """Estimators timed in the ``pipelines`` section; every other one is a graph benchmark."""
 
-DEFAULT_GRAPH = ("isam2:irwgh", "isam2:acauchy", "fixedlag:acauchy", "swarm-fixedlag:acauchy")
+DEFAULT_GRAPH = ("isam2:irwgh", "isam2:acauchy", "fixedlag:acauchy", "swarm-sliding:acauchy")
 """Graph pipelines timed by default."""
 
-# The full-history swarm solvers (swarm-isam2, swarm-batch) and the batch smoother are left out
-# of the default on the full 3600 s scenario: a 10-UAV hour in full-history iSAM2 grew past
-# 17 GB of memory (measured); time them on request with --pipelines.
+# The full-history swarm solvers (swarm-isam2, swarm-batch) are left out of the default on the
+# full 3600 s scenario: a 10-UAV hour in full-history iSAM2 grows to 17.8 GB of memory and its
+# update time grows with the history (64 ms mean over the hour, measured); the sliding-window
+# swarm iSAM2 stays at 1.4 GB. Time them on request with --pipelines.
 
 
 def default_pipelines() -> list[str]:
