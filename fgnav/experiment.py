@@ -90,7 +90,7 @@ def thesis_style_tables(report: dict) -> list[str]:
 
 
 def render_markdown(report: dict, dataset_summary: str) -> str:
-    from fgnav.report import format_pipeline_table
+    from fgnav.report import format_pipeline_table, format_uav_table
 
     lines = [
         f"# fgnav run: {report['scenario']['name']} (seed {report['seed']})",
@@ -108,6 +108,11 @@ def render_markdown(report: dict, dataset_summary: str) -> str:
     for t in thesis_style_tables(report):
         lines += [t, ""]
     lines += ["## All pipelines", "", format_pipeline_table(report["pipelines"]), ""]
+    uav_table = format_uav_table(report["pipelines"])
+    if uav_table:
+        lines += ["## Every UAV (joint swarm graphs)", "",
+                  "3D RMSE (m) of each UAV's own solution, same epochs as above.", "",
+                  uav_table, ""]
     if "exponent_sweep" in report:
         from fgnav.report import thesis_tables
 

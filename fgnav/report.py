@@ -12,7 +12,7 @@ from pathlib import Path
 from fgnav.atomic import atomic_write
 
 __all__ = ["write_atomic", "thesis_tables", "format_pipeline_table", "format_thesis_table",
-           "write_report"]
+           "format_uav_table", "write_report"]
 
 
 def write_atomic(path: Path, text: str) -> Path:
@@ -87,6 +87,32 @@ def format_pipeline_table(rows: list[dict]) -> str:
             f" {_f(n['u'])} | {_f(h['rmse_3d_m'])} | {_f(h['nees_pos_mean'], 2)} |"
             f" {_f(r['runtime_s'], 1)} |"
         )
+    return "\n".join(lines)
+
+
+def format_uav_table(rows: list[dict]) -> str:
+    """Markdown table of every UAV's 3D RMSE for the pipelines that estimate the wingmen
+    themselves (joint swarm graphs), beside the wingmen's own EKFs; "" when there is none."""
+    joint = [r for r in rows if r.get("uavs") and r["estimator"].startswith("swarm-")]
+    own = next((r for r in rows if r.get("uavs") and r["estimator"] == "ekf"), None)
+    if not joint:
+        return ""
+    n = max(len(r["uavs"]) for r in joint)
+    lines = ["| pipeline | mode | " + " | ".join(["host"] + [f"w{i}" for i in range(1, n)])
+             + " | wingmen mean |", "|---|---|" + "---|" * (n + 1)]
+
+    def row(name, mode, uavs):
+        by = {u["uav"]: u["rmse_3d_m"] for u in uavs}
+        cells = [_f(by.get(i)) for i in range(n)]
+        wing = [by[i] for i in range(1, n) if by.get(i) is not None]
+        mean = sum(wing) / len(wing) if wing else None
+        return f"| {name} | {mode} | " + " | ".join(cells) + f" | {_f(mean)} |"
+
+    if own:
+        lines.append(row("wingmen's own EKFs", "causal",
+                         [u for u in own["uavs"] if u["uav"] > 0]))
+    for r in joint:
+        lines.append(row(r["name"], r["mode"], r["uavs"]))
     return "\n".join(lines)
 
 

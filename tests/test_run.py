@@ -60,3 +60,23 @@ def test_run_on_a_dataset_file_and_bad_pipeline(tmp_path, quick_ds, capsys):
     assert json.loads((out / "report.json").read_text())["scenario"]["name"] == "quick"
     assert main(["run", "quick", "--pipelines", "ekf:bogus", "--out", str(out)]) == 2
     assert "ekf:bogus" in capsys.readouterr().err
+
+
+def test_uav_table_lists_every_uav_of_joint_swarm_rows():
+    from fgnav.report import format_uav_table
+
+    def uavs(*rmse):
+        return [{"uav": i, "rmse_3d_m": e} for i, e in enumerate(rmse)]
+
+    rows = [
+        {"name": "ekf:oracle", "estimator": "ekf", "mode": "causal", "uavs": uavs(0.3, 0.4, 0.6)},
+        {"name": "isam2:oracle", "estimator": "isam2", "mode": "causal", "uavs": uavs(0.2)},
+        {"name": "swarm-sliding:oracle", "estimator": "swarm-sliding", "mode": "causal",
+         "uavs": uavs(0.25, 0.3, 0.5)},
+    ]
+    lines = format_uav_table(rows).splitlines()
+    assert lines[0].startswith("| pipeline | mode | host | w1 | w2 | wingmen mean |")
+    assert lines[2] == "| wingmen's own EKFs | causal | - | 0.400 | 0.600 | 0.500 |"
+    assert lines[3] == "| swarm-sliding:oracle | causal | 0.250 | 0.300 | 0.500 | 0.400 |"
+    assert len(lines) == 4  # the host-centric graph has no wingman estimates of its own
+    assert format_uav_table(rows[:2]) == ""

@@ -128,6 +128,6 @@ def _register_all():
 
 
 _register_all()
-for _name in ("isam2:irwgh", "isam2:flag", "isam2:acauchy"):
+for _name in ("isam2:irwgh", "isam2:flag", "isam2:acauchy", "swarm-sliding:acauchy"):
     if _name not in DEFAULT_PIPELINES:
         DEFAULT_PIPELINES.append(_name)
