@@ -7,7 +7,7 @@ scores each subset solution by how well it fits its own ranges, and combines the
 weights that favour the well-fitting (LOS) ones. The output position gives the "corrected
 distances" ``||X - P_i||`` that the thesis feeds to its cooperative filter (thesis sec. 6.4).
 
-Two estimators share one batched subset solver:
+Two estimators share one subset solver (see "Implementation and cost" below):
 
 * :func:`rwgh` -- classic RWGH (Chen 1999): every subset of size ``>= min_subset``, weights
   ``1 / R_k``;
@@ -30,9 +30,10 @@ For a subset ``S_k`` the position ``X_k`` minimises ``sum_{i in S_k} (d_i - ||X 
 
 * ``|S_k| >= 4``: linear start from the centred difference of squares (thesis sec. 6.1, written
   symmetrically in the anchors) ``2 (P_i - P_bar) . X = (|P_i|^2 - mean|P|^2) - (d_i^2 -
-  mean d^2)``, then batched Gauss-Newton (all subsets of one size at once). If the subset's
-  anchors are (nearly) coplanar the linear form is singular and Gauss-Newton starts from the
-  seed instead (see "Seed and prior"). The greedy growth steps of :func:`improved_rwgh` start
+  mean d^2)``, then Gauss-Newton. If the subset's anchors are (nearly) coplanar the linear
+  form is singular and Gauss-Newton starts from the seed instead (see "Seed and prior"); the
+  all-anchor fix, which is the seed when there is no prior, then keeps its linear start (its
+  anchors passed the coplanarity check). The greedy growth steps of :func:`improved_rwgh` start
   from the previous set's fix.
 * ``|S_k| = 3``: three spheres meet in two points mirrored in the anchors' plane (the thesis'
   linear form leaves 2 equations in 3 unknowns). Both are computed in closed form and the one on
@@ -40,7 +41,7 @@ For a subset ``S_k`` the position ``X_k`` minimises ``sum_{i in S_k} (d_i - ||X 
 
 Gauss-Newton stops when the remaining error, estimated from the contraction of successive steps,
 is below 1 nm + 1 % of the subset's RMS range residual (exact ranges converge to ~1e-9 m; a fix
-is meaningful only to within its residual anyway). Batched solves stop after 5 iterations: LOS
+is meaningful only to within its residual anyway). Subset solves stop after 5 iterations: LOS
 subsets need 2-4, and a subset still moving then is an NLOS one whose Gauss-Newton converges only
 linearly. It keeps its last iterate, whose residual is honest (the residual there, never below
 the least-squares one), so its weight can only be smaller than if it had converged; in 300
@@ -154,6 +155,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from fgnav.nlos import _rwgh_kernels as _k
+from fgnav.nlos._rwgh_kernels import _GEOM_REL_TOL
+
 __all__ = [
     "DEFAULT_MAX_GDOP",
     "RwghResult",
@@ -174,35 +178,9 @@ range / distance of the host from the anchors' best-fit plane). Measured with 9 
 (``min_subset = 5``: RMSE 6.0 m against 3.7 m with 10); 10 is the smallest value without that
 loss."""
 
-_RESIDUAL_FLOOR_M2 = 1e-12
-# (1 um)^2: exact-fit residuals (3-subsets, exact ranges) are rounding noise far below any UWB
-# noise; flooring them makes them tie instead of being ranked, and keeps log(R) finite.
-_GEOM_REL_TOL = 1e-3
-# Singular-value ratio of centred anchor coordinates below which anchors count as collinear /
-# coplanar (e.g. 0.2 m out of plane across a 200 m formation), and the sine of the smallest
-# angle below which a triple counts as collinear.
-_LINEAR_INIT_REL_TOL = 1e-6
-# det(S) / (trace(S)/3)^3 of a subset's anchor scatter S below which the linear initialisation is
-# singular (out-of-plane spread below ~5e-4 of the in-plane spread): seed Gauss-Newton instead.
-_GN_MAX_ITER = 5
-_GN_MAX_ITER_SINGLE = 50
-_GN_MAX_ITER_TRILATERATE = 500
-_GN_STEP_TOL_M = 1e-9
-_GN_STEP_TOL_REL = 1e-2
-# Gauss-Newton stops when its remaining error, estimated as step * c / (1 - c) from the
-# contraction c of successive steps, is below 1 nm (+) 1e-2 of the subset's RMS range residual:
-# c ~ residual / range, ~1e-3 for LOS subsets (exact ranges reach ~1e-9 m, 0.15 m noise
-# ~1e-6 m), ~0.1-0.5 for NLOS subsets (linear; cm-level on a fix whose residual is metres). The
-# iteration limits are discussed in the module docstring.
-_GN_DIVERGED_FACTOR = 10.0
-_GN_DAMPING_REL = 1e-12
-# Relative diagonal loading of H^T H: keeps the batched solve from raising on an exactly singular
-# subset (flagged later by its GDOP) and does not move a converged fix (the gradient is zero).
-_AMBIGUITY_SIGMAS = 3.0
-# A seed closer than 3 sigma to a subset's anchor plane cannot say which mirror root is right.
-_PRIOR_GATE_CHI2 = 21.107513
-# Chi-square quantile, 3 dof, 1 - 1e-4 (scipy.stats.chi2.ppf(0.9999, 3)): a subset fix whose
-# normalised distance from the prior exceeds it is a mirror-type solution, not noise.
+# The solver's tolerances and iteration limits (_GN_*, _LINEAR_INIT_REL_TOL, _AMBIGUITY_SIGMAS,
+# _PRIOR_GATE_CHI2, _RESIDUAL_FLOOR_M2, _GEOM_REL_TOL) live beside the kernels that use them, in
+# fgnav.nlos._rwgh_kernels, each with its reason.
 
 
 @dataclass(frozen=True)
@@ -401,319 +379,71 @@ def _prepare(anchors, ranges, prior, prior_sigma, min_subset, *, need_full_rank=
 
 
 # --------------------------------------------------------------------------------------------
-# Batched subset solver
+# Subset tables and the result
 # --------------------------------------------------------------------------------------------
 @lru_cache(maxsize=256)
 def _combination_index(m: int, k: int) -> np.ndarray:
-    """All ``C(m, k)`` k-subsets of ``range(m)`` in lexicographic order, (C(m,k), k) int."""
-    idx = np.array(list(combinations(range(m), k)), dtype=np.intp).reshape(-1, k)
-    idx.setflags(write=False)
-    return idx
+    """All ``C(m, k)`` k-subsets of ``range(m)`` in lexicographic order, (C(m,k), k) int64.
 
-
-def _normal_matrix(U):
-    """``H^T H`` of unit line-of-sight rows ``U`` (B, k, 3) -> (B, 3, 3)."""
-    return np.matmul(np.swapaxes(U, 1, 2), U)
-
-
-def _sym3_adjugate(N):
-    """Adjugate entries (c00, c01, c02, c11, c12, c22) and determinant of symmetric (B, 3, 3).
-
-    Closed form, giving the determinant and the trace of the inverse at once (GDOP, linear start);
-    only used on matrices whose conditioning is then checked.
+    Cached and shared: never modified (left writable so that the kernels see one array type).
     """
-    a00, a01, a02 = N[:, 0, 0], N[:, 0, 1], N[:, 0, 2]
-    a11, a12, a22 = N[:, 1, 1], N[:, 1, 2], N[:, 2, 2]
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    c11 = a00 * a22 - a02 * a02
-    c12 = a01 * a02 - a00 * a12
-    c22 = a00 * a11 - a01 * a01
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    return (c00, c01, c02, c11, c12, c22), det
+    return np.array(list(combinations(range(m), k)), dtype=np.int64).reshape(-1, k)
 
 
-def _sym3_solve(N, b):
-    """Solve symmetric ``N x = b`` for stacks N (B, 3, 3), b (B, 3); returns x (B, 3), det (B,)."""
-    (c00, c01, c02, c11, c12, c22), det = _sym3_adjugate(N)
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    x = np.empty(b.shape)
-    x[:, 0] = c00 * b0 + c01 * b1 + c02 * b2
-    x[:, 1] = c01 * b0 + c11 * b1 + c12 * b2
-    x[:, 2] = c02 * b0 + c12 * b1 + c22 * b2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return x / det[:, None], det
+class _ClassicSubsets(NamedTuple):
+    """The subsets of classic RWGH: sizes ``s .. m``, lexicographic within a size."""
+
+    idx: np.ndarray  # (B, m) int64, local anchor indices, -1 padded; the all-anchor set last
+    sizes: np.ndarray  # (B,) int64
+    blocks: tuple[tuple[int, int, int], ...]  # (first row, end row, size) of each size
 
 
-def _gdop_of_normal(N):
-    """``sqrt(trace(N^-1))`` of symmetric 3x3 stacks (B, 3, 3) via the adjugate; inf if singular."""
-    (c00, _, _, c11, _, c22), det = _sym3_adjugate(N)
-    tr_adj = c00 + c11 + c22
-    with np.errstate(divide="ignore", invalid="ignore"):
-        g2 = tr_adj / det
-    # det <= tiny means rank-deficient H (all lines of sight in one plane): GDOP is infinite.
-    ok = np.isfinite(g2) & (det > 1e-15 * np.maximum(tr_adj, 1e-300) ** 1.5) & (g2 > 0.0)
-    return np.where(ok, np.sqrt(np.where(ok, g2, 1.0)), np.inf)
+@lru_cache(maxsize=64)
+def _classic_subsets(m: int, s: int) -> _ClassicSubsets:
+    """Cached and shared, like :func:`_combination_index`."""
+    parts = [_combination_index(m, k) for k in range(s, m + 1)]
+    idx = np.full((sum(p.shape[0] for p in parts), m), -1, dtype=np.int64)
+    sizes = np.empty(idx.shape[0], dtype=np.int64)
+    blocks, r = [], 0
+    for p in parts:
+        b, k = p.shape
+        idx[r : r + b, :k] = p
+        sizes[r : r + b] = k
+        blocks.append((r, r + b, k))
+        r += b
+    return _ClassicSubsets(idx, sizes, tuple(blocks))
 
 
-def _los(X, Ps):
-    """Ranges (B, k) [m] and unit vectors (B, k, 3) from anchors Ps (B, k, 3) to fixes X (B, 3)."""
-    diff = X[:, None, :] - Ps
-    rho = np.sqrt(np.einsum("bki,bki->bk", diff, diff))
-    # A fix on an anchor (zero range) has no direction; a zero row only drops that range's
-    # Jacobian, instead of a NaN that would poison the whole batch.
-    U = diff / np.maximum(rho, 1e-12)[..., None]
-    return rho, U
+def _kernel_inputs(pb, max_gdop):
+    """Prior and sigma as arrays with flags (the kernels take no None), and the checked
+    ``max_gdop``."""
+    max_gdop = float(max_gdop)
+    if not max_gdop > 0.0:  # (n unit lines of sight give GDOP >= 3 / sqrt(n))
+        raise ValueError(f"max_gdop must be > 0, got {max_gdop}")
+    use_prior, use_sigma = pb.prior is not None, pb.sigma is not None
+    prior = pb.prior if use_prior else np.zeros(3)
+    sigma = pb.sigma if use_sigma else np.ones(3)
+    return prior, use_prior, sigma, use_sigma, max_gdop
 
 
-def _linear_init(Ps, ds):
-    """Difference-of-squares linear fix of (B, k >= 4) subsets; returns X (B, 3), ok (B,)."""
-    P_bar = Ps.mean(axis=1)
-    Pc = Ps - P_bar[:, None, :]
-    sq = np.einsum("bki,bki->bk", Ps, Ps)
-    d2 = ds * ds
-    # Centred (symmetric in the anchors) form of thesis sec. 6.1:
-    # 2 (P_i - P_bar) . X = (|P_i|^2 - mean |P|^2) - (d_i^2 - mean d^2)
-    rhs_k = (sq - sq.mean(axis=1, keepdims=True)) - (d2 - d2.mean(axis=1, keepdims=True))
-    S = np.matmul(np.swapaxes(Pc, 1, 2), Pc)
-    rhs = 0.5 * np.einsum("bki,bk->bi", Pc, rhs_k)
-    X, det = _sym3_solve(S, rhs)
-    scale = (np.trace(S, axis1=1, axis2=2) / 3.0) ** 3
-    ok = det > _LINEAR_INIT_REL_TOL * scale
-    # Exactly singular scatter (coplanar subset): a zero start instead of inf/NaN; those rows are
-    # replaced by the seeded start (or flagged by their GDOP after Gauss-Newton).
-    X[~(det > 1e-14 * scale)] = 0.0
-    return X, ok
+def _rows(B):
+    """Empty per-subset outputs of a kernel: X (B, 3), R, gdop (B,), converged, gated (B,)."""
+    return (
+        np.empty((B, 3)),
+        np.empty(B),
+        np.empty(B),
+        np.empty(B, dtype=bool),
+        np.empty(B, dtype=bool),
+    )
 
 
-def _gauss_newton(Ps, ds, X, max_iter=None):
-    """Batched Gauss-Newton on ``sum_i (d_i - ||X - P_i||)^2``.
-
-    Each subset stops when its remaining error, estimated from the contraction of successive
-    steps as ``step * c / (1 - c)`` with ``c = step_k / step_{k-1}``, is below
-    ``_GN_STEP_TOL_M + _GN_STEP_TOL_REL * RMS residual`` (or its step is below
-    ``_GN_STEP_TOL_M``). Residual and normal matrix are evaluated at the returned fix.
-
-    Parameters
-    ----------
-    Ps : (B, k, 3) ndarray, m
-        Anchors of each subset.
-    ds : (B, k) ndarray, m
-        Their ranges.
-    X : (B, 3) ndarray, m
-        Starting fixes.
-    max_iter : int, optional
-        Iteration limit, default ``_GN_MAX_ITER``.
-
-    Returns
-    -------
-    X : (B, 3) ndarray, m
-        Fixes after at most ``max_iter`` steps.
-    rss : (B,) ndarray, m^2
-        Sum of squared range residuals at X.
-    N : (B, 3, 3) ndarray
-        ``H^T H`` at X (unit line-of-sight rows).
-    converged : (B,) ndarray of bool
-        Whether the tolerance was met.
-    diverged : (B,) ndarray of bool
-        Whether the iterate left the region of the spheres (a fix an order of magnitude beyond
-        every sphere: typical of an NLOS subset started far off by the linear form) or became
-        non-finite; such a fix is meaningless.
-    """
-    max_iter = _GN_MAX_ITER if max_iter is None else max_iter
-    B, k = ds.shape
-    X_out = np.array(X, dtype=float)
-    rss_out = np.full(B, np.inf)
-    N_out = np.zeros((B, 3, 3))
-    converged = np.zeros(B, dtype=bool)
-    diverged = np.zeros(B, dtype=bool)
-    # Diverged: RMS range residual beyond 10 x (largest range + largest anchor distance from the
-    # local origin), i.e. an iterate an order of magnitude beyond every sphere. Written on the
-    # sum of squares so that one comparison also catches NaN.
-    reach = ds.max() + math.sqrt(np.einsum("bki,bki->bk", Ps, Ps).max())
-    lim = k * (_GN_DIVERGED_FACTOR * reach) ** 2
-    load = _GN_DAMPING_REL * k * np.eye(3)
-    tol_abs2 = _GN_STEP_TOL_M**2
-    tol_rel2 = _GN_STEP_TOL_REL**2 / k
-    active = np.arange(B)
-    Pa, da, Xa = Ps, ds, X_out  # Xa is only ever rebound, never modified in place
-    step2 = prev2 = None
-    for it in range(max_iter + 1):
-        # Evaluate at the current iterate; a subset leaves with the values of its last iterate.
-        rho, U = _los(Xa, Pa)
-        e = da - rho
-        ee = np.einsum("bk,bk->b", e, e)
-        N = _normal_matrix(U)
-        lost = ~(ee <= lim)
-        if it == 0:
-            leave = done = lost & False
-        else:
-            # Remaining error ~ step * c / (1 - c), c = step_k / step_{k-1} (c = 1/2 after the
-            # first step); tolerance^2 = (1 nm)^2 + (1e-2 RMS residual)^2. Active subsets have
-            # step_{k-1} > 1 nm, so the ratio is finite.
-            tol2 = tol_abs2 + tol_rel2 * ee
-            if prev2 is None:
-                done = step2 <= tol2
-            else:
-                c2 = step2 / prev2
-                r = 1.0 - np.sqrt(c2)
-                done = (step2 <= tol_abs2) | ((r > 0.0) & (step2 * c2 <= tol2 * (r * r)))
-            done &= ~lost
-            leave = done | lost
-        if it == max_iter:
-            leave = lost | True
-        if leave.any():
-            ids = active[leave]
-            X_out[ids] = Xa[leave]
-            rss_out[ids] = ee[leave]
-            N_out[ids] = N[leave]
-            converged[ids] = done[leave]
-            diverged[ids] = lost[leave]
-            keep = ~leave
-            if not keep.any():
-                break
-            active = active[keep]
-            Pa, da, Xa = Pa[keep], da[keep], Xa[keep]
-            U, e, N = U[keep], e[keep], N[keep]
-            if step2 is not None:
-                step2 = step2[keep]
-        g = np.einsum("bki,bk->bi", U, e)
-        dX = np.linalg.solve(N + load, g[..., None])[..., 0]
-        Xa = Xa + dX
-        prev2 = step2
-        step2 = np.einsum("bi,bi->b", dX, dX)
-    return X_out, rss_out, N_out, converged, diverged
-
-
-def _plane_side_ok(normals, offsets_m, sigma):
-    """Whether a seed at signed distance ``offsets_m`` (B,) from planes with unit ``normals``
-    (B, 3) is > 3 sigma from the plane, so it resolves the mirror ambiguity; sigma (3,) or None."""
-    if sigma is None:
-        return np.ones(offsets_m.shape, dtype=bool)
-    sigma_n = np.sqrt(np.einsum("bi,bi->b", normals * sigma, normals * sigma))
-    return np.abs(offsets_m) >= _AMBIGUITY_SIGMAS * sigma_n
-
-
-def _solve_three(Ps, ds, seed, sigma):
-    """Closed-form 3-sphere intersection nearest ``seed`` (3,); returns X (B, 3), ok (B,)."""
-    P1 = Ps[:, 0]
-    e1 = Ps[:, 1] - P1
-    e2 = Ps[:, 2] - P1
-    g11 = np.einsum("bi,bi->b", e1, e1)
-    g22 = np.einsum("bi,bi->b", e2, e2)
-    g12 = np.einsum("bi,bi->b", e1, e2)
-    nrm = np.cross(e1, e2)
-    nn = np.sqrt(np.einsum("bi,bi->b", nrm, nrm))
-    ok = nn > _GEOM_REL_TOL * np.sqrt(g11 * g22)  # sine of the angle at P1
-    nn_safe = np.where(ok, nn, 1.0)
-    normal = nrm / nn_safe[:, None]
-    d1, d2, d3 = ds[:, 0], ds[:, 1], ds[:, 2]
-    # In-plane foot q = a e1 + b e2 of the two roots: q . e1 = c1, q . e2 = c2 (differences of
-    # the sphere equations), Gram determinant = |e1 x e2|^2.
-    c1 = 0.5 * (g11 + d1 * d1 - d2 * d2)
-    c2 = 0.5 * (g22 + d1 * d1 - d3 * d3)
-    gram = nn_safe * nn_safe
-    a = (g22 * c1 - g12 * c2) / gram
-    b = (g11 * c2 - g12 * c1) / gram
-    q = a[:, None] * e1 + b[:, None] * e2
-    h2 = d1 * d1 - np.einsum("bi,bi->b", q, q)
-    ok &= h2 >= 0.0  # h2 < 0: the spheres have no common point
-    h = np.sqrt(np.maximum(h2, 0.0))
-    foot = P1 + q
-    offset = np.einsum("bi,bi->b", normal, seed - foot)
-    side = np.where(offset >= 0.0, 1.0, -1.0)
-    X = foot + (side * h)[:, None] * normal
-    ok &= _plane_side_ok(normal, offset, sigma)
-    return X, ok
-
-
-def _seeded_start(Ps, seed, sigma):
-    """Gauss-Newton start for near-coplanar subsets: the seed, with the ambiguity test."""
-    Pc = Ps - Ps.mean(axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(np.matmul(np.swapaxes(Pc, 1, 2), Pc))
-    normal = vecs[:, :, 0]  # eigenvector of the smallest eigenvalue: the plane normal
-    offset = np.einsum("bi,bi->b", normal, seed - Ps.mean(axis=1))
-    X = np.broadcast_to(seed, (Ps.shape[0], 3)).copy()
-    return X, _plane_side_ok(normal, offset, sigma)
-
-
-class _Fixes(NamedTuple):
-    """Subset fixes in the local frame, one row per subset."""
-
-    X: np.ndarray  # (B, 3) m
-    R: np.ndarray  # (B,) m^2, inf if degenerate
-    gdop: np.ndarray  # (B,)
-    converged: np.ndarray  # (B,) bool
-    gated: np.ndarray  # (B,) bool, fix inconsistent with the prior
-
-    def row(self, i):
-        return _Fixes(*(a[i : i + 1] for a in self))
-
-    @staticmethod
-    def concat(parts):
-        return _Fixes(*(np.concatenate(arrays) for arrays in zip(*parts, strict=True)))
-
-    def merit(self):
-        """Residual used for ranking and weighting: inf if degenerate or gated, floored."""
-        return np.where(self.gated, np.inf, np.maximum(self.R, _RESIDUAL_FLOOR_M2))
-
-
-@dataclass(frozen=True)
-class _Context:
-    """What every subset solve of one problem shares (local frame)."""
-
-    P: np.ndarray  # (m, 3) m
-    d: np.ndarray  # (m,) m
-    prior: np.ndarray | None  # (3,) m
-    sigma: np.ndarray | None  # (3,) m
-    max_gdop: float
-    seed: object  # (3,) m array or a callable returning it (mirror choices)
-
-    def seed_value(self):
-        return self.seed() if callable(self.seed) else self.seed
-
-
-def _solve_subsets(ctx, idx, x_start=None):
-    """Solve the subsets ``idx`` (B, k) of ``ctx``'s anchors; returns :class:`_Fixes`.
-
-    Degenerate subsets (module docstring) get ``R = inf``; fixes farther from the prior than the
-    gate (when ``prior_sigma`` is given) are flagged ``gated``. ``x_start`` (3,) [m], if given
-    and finite, starts Gauss-Newton for every subset (k >= 4) instead of the linear form.
-    """
-    Ps = ctx.P[idx]
-    ds = ctx.d[idx]
-    B, k = idx.shape
-    if k == 3:
-        X, ok = _solve_three(Ps, ds, ctx.seed_value(), ctx.sigma)
-        conv = np.ones(B, dtype=bool)  # closed form
-        rho, U = _los(X, Ps)
-        rss = np.einsum("bk,bk->b", ds - rho, ds - rho)
-        N = _normal_matrix(U)
-    else:
-        ok = np.ones(B, dtype=bool)
-        if x_start is not None and np.all(np.isfinite(x_start)):
-            X = np.broadcast_to(x_start, (B, 3))
-        else:
-            X, lin_ok = _linear_init(Ps, ds)
-            if ctx.seed is not None and not np.all(lin_ok):
-                bad = ~lin_ok
-                X[bad], ok[bad] = _seeded_start(Ps[bad], ctx.seed_value(), ctx.sigma)
-            # Without a seed (only the all-anchor fix, whose anchors passed the coplanarity
-            # check) the linear start is kept; it is well-conditioned enough for Gauss-Newton.
-        X, rss, N, conv, lost = _gauss_newton(
-            Ps, ds, X, _GN_MAX_ITER_SINGLE if B == 1 else _GN_MAX_ITER
+def _check_status(status, m, gdop_full, max_gdop):
+    if status == _k.FULL_FIX_DEGENERATE:
+        raise ValueError(
+            f"geometry too weak: the fix from all {m} valid anchors has GDOP {gdop_full:.3g} "
+            f"(max_gdop = {max_gdop:g}) or diverged, so every subset is degenerate"
         )
-        ok &= ~lost
-    R = rss / k
-    g = _gdop_of_normal(N)
-    ok &= np.isfinite(R) & (g <= ctx.max_gdop)  # a non-finite fix has a non-finite residual
-    if ctx.prior is not None and ctx.sigma is not None:
-        z = (X - ctx.prior) / ctx.sigma
-        gated = np.einsum("bi,bi->b", z, z) > _PRIOR_GATE_CHI2
-    else:
-        gated = np.zeros(B, dtype=bool)
-    return _Fixes(X, np.where(ok, R, np.inf), g, conv, gated)
+    assert status == _k.OK, status
 
 
 def _log_weights(merit, exponent):
@@ -732,45 +462,12 @@ def _log_weights(merit, exponent):
     return w / w.sum()
 
 
-# --------------------------------------------------------------------------------------------
-# Public estimators
-# --------------------------------------------------------------------------------------------
-def _full_fix(ctx, x_start=None):
-    """Fix of all valid anchors (the size-m subset), used as seed and fallback."""
-    m = ctx.P.shape[0]
-    full = _solve_subsets(ctx, np.arange(m)[None, :], x_start)
-    if not np.isfinite(full.R[0]):
-        raise ValueError(
-            f"geometry too weak: the fix from all {m} valid anchors has GDOP {full.gdop[0]:.3g} "
-            f"(max_gdop = {ctx.max_gdop:g}) or diverged, so every subset is degenerate"
-        )
-    return full
-
-
-class _LazySeed:
-    """Seed for mirror choices: the prior, else the all-anchor fix, solved only when first asked
-    for (improved RWGH with ``min_subset >= 4`` rarely needs it)."""
-
-    def __init__(self):
-        self.ctx, self.full = None, None
-
-    def __call__(self):
-        if self.ctx.prior is not None:
-            return self.ctx.prior
-        if self.full is None:
-            self.full = _full_fix(self.ctx)
-        return self.full.X[0]
-
-
-def _context(pb, max_gdop, seed):
-    max_gdop = float(max_gdop)
-    if not max_gdop > 0.0:  # (n unit lines of sight give GDOP >= 3 / sqrt(n))
-        raise ValueError(f"max_gdop must be > 0, got {max_gdop}")
-    return _Context(P=pb.P, d=pb.d, prior=pb.prior, sigma=pb.sigma, max_gdop=max_gdop, seed=seed)
-
-
-def _finish(pb, fixes, subsets_local, n_solves, exponent):
-    merit = fixes.merit()
+def _finish(pb, rows, subsets, n_solves, exponent):
+    """Weights, position and the read-only result from the kernel's per-subset ``rows``
+    (X, R, gdop, converged, gated) and the ``subsets`` (input indices, ascending)."""
+    X, R, g, converged, gated = rows
+    # Residual used for weighting: inf if degenerate or gated, floored.
+    merit = np.where(gated, np.inf, np.maximum(R, _k._RESIDUAL_FLOOR_M2))
     weights = _log_weights(merit, exponent)
     if weights is None or not np.any(weights[:-1] > 0.0):
         # Only the all-anchor fix (last row; it passed the geometry check) is left, or not even
@@ -780,22 +477,11 @@ def _finish(pb, fixes, subsets_local, n_solves, exponent):
         fallback = "least_squares_all"
     else:
         fallback = None
-    position = weights @ np.where(weights[:, None] > 0.0, fixes.X, 0.0) + pb.origin
+    position = weights @ np.where(weights[:, None] > 0.0, X, 0.0) + pb.origin
     # (degenerate rows may hold NaN fixes; 0 * NaN would poison the mean)
     corrected = np.full(pb.anchors.shape[0], np.nan)
     corrected[pb.valid] = np.linalg.norm(pb.anchors[pb.valid] - position, axis=1)
-    subsets = tuple(tuple(sorted(int(pb.order[j]) for j in s)) for s in subsets_local)
-    arrays = [
-        position,
-        corrected,
-        fixes.X + pb.origin,
-        fixes.R,
-        fixes.gdop,
-        fixes.converged,
-        fixes.gated,
-        weights,
-        pb.valid.copy(),
-    ]
+    arrays = [position, corrected, X + pb.origin, R, g, converged, gated, weights, pb.valid.copy()]
     for a in arrays:
         a.setflags(write=False)
     return RwghResult(
@@ -814,6 +500,9 @@ def _finish(pb, fixes, subsets_local, n_solves, exponent):
     )
 
 
+# --------------------------------------------------------------------------------------------
+# Public estimators
+# --------------------------------------------------------------------------------------------
 def rwgh(anchors, ranges, prior=None, prior_sigma=None, *, min_subset=4, max_gdop=DEFAULT_MAX_GDOP):
     """Classic residual weighting (Chen 1999; thesis sec. 6.2, corrected per DESIGN.md 6-7).
 
@@ -851,21 +540,20 @@ def rwgh(anchors, ranges, prior=None, prior_sigma=None, *, min_subset=4, max_gdo
         On degenerate input (module docstring, "Degenerate input").
     """
     pb = _prepare(anchors, ranges, prior, prior_sigma, min_subset)
+    prior_l, use_prior, sigma, use_sigma, max_gdop = _kernel_inputs(pb, max_gdop)
     m = pb.P.shape[0]
-    ctx = _context(pb, max_gdop, pb.prior)
-    full = _full_fix(ctx)
-    if pb.prior is None:
-        ctx = _context(pb, max_gdop, full.X[0])
-    parts, subsets = [], []
-    for k in range(min_subset, m):
-        idx = _combination_index(m, k)
-        parts.append(_solve_subsets(ctx, idx))
-        subsets.extend(map(tuple, idx.tolist()))
-    parts.append(full)
-    subsets.append(tuple(range(m)))
+    table = _classic_subsets(m, min_subset)
+    rows = _rows(table.idx.shape[0])
+    status = _k.classic(
+        pb.P, pb.d, prior_l, use_prior, sigma, use_sigma, max_gdop, table.idx, table.sizes, *rows
+    )
+    _check_status(status, m, rows[2][-1], max_gdop)
+    subsets = []
+    for r0, r1, k in table.blocks:
+        subsets.extend(map(tuple, np.sort(pb.order[table.idx[r0:r1, :k]], axis=1).tolist()))
     n_solves = classic_solve_count(m, min_subset)
     assert n_solves == len(subsets)
-    return _finish(pb, _Fixes.concat(parts), subsets, n_solves, 1.0)
+    return _finish(pb, rows, tuple(subsets), n_solves, 1.0)
 
 
 def improved_rwgh(
@@ -914,39 +602,28 @@ def improved_rwgh(
     if not math.isfinite(exponent) or exponent <= 0.0:
         raise ValueError(f"exponent must be finite and > 0, got {exponent}")
     pb = _prepare(anchors, ranges, prior, prior_sigma, min_subset)
+    prior_l, use_prior, sigma, use_sigma, max_gdop = _kernel_inputs(pb, max_gdop)
     m = pb.P.shape[0]
-    seed = _LazySeed()
-    ctx = seed.ctx = _context(pb, max_gdop, seed)
-    records, rec_sets = [], []
-    n_solves = 0
-    current = None
-    for size in range(min_subset, m + 1):
-        if size == m:
-            # The only size-m candidate: all valid anchors (reused if already solved as seed).
-            cand = np.arange(m)[None, :]
-            if seed.full is not None:
-                fixes = seed.full
-            else:
-                fixes = _full_fix(ctx, records[-1].X[0] if records else None)
-        elif current is None:
-            cand = _combination_index(m, size)
-            fixes = _solve_subsets(ctx, cand)
-        else:
-            members = current.tolist()
-            cand = np.array(
-                [sorted(members + [j]) for j in range(m) if j not in members], dtype=np.intp
-            )
-            # Growth candidates B + {j} start from the fix of B: LOS candidates are then one or
-            # two Gauss-Newton steps from their solution, and the linear form (which amplifies
-            # an NLOS bias into hundreds of metres) is not needed.
-            fixes = _solve_subsets(ctx, cand, records[-1].X[0])
-        n_solves += cand.shape[0]
-        best = int(np.argmin(fixes.merit()))  # first minimum: ties go to the canonical order
-        current = cand[best]
-        records.append(fixes.row(best))
-        rec_sets.append(tuple(current.tolist()))
-    assert n_solves == improved_solve_count(m, min_subset)
-    return _finish(pb, _Fixes.concat(records), rec_sets, n_solves, exponent)
+    n_sets = m - min_subset + 1
+    rows = _rows(n_sets)
+    sets = np.empty((n_sets, m), dtype=np.int64)
+    status = _k.improved(
+        pb.P,
+        pb.d,
+        prior_l,
+        use_prior,
+        sigma,
+        use_sigma,
+        max_gdop,
+        _combination_index(m, min_subset),
+        *rows,
+        sets,
+    )
+    _check_status(status, m, rows[2][-1], max_gdop)
+    subsets = tuple(
+        tuple(sorted(pb.order[sets[i, : min_subset + i]].tolist())) for i in range(n_sets)
+    )
+    return _finish(pb, rows, subsets, improved_solve_count(m, min_subset), exponent)
 
 
 # --------------------------------------------------------------------------------------------
@@ -987,7 +664,6 @@ def trilaterate(anchors, ranges, x0=None, prior=None, prior_sigma=None):
         anchors without a seed; collinear anchors; an ambiguous seed; 3 spheres that do not meet.
     """
     pb = _prepare(anchors, ranges, prior, prior_sigma, 3, need_full_rank=False)
-    m = pb.P.shape[0]
     seed = None
     if x0 is not None:
         x0 = np.asarray(x0, dtype=float)
@@ -1001,31 +677,25 @@ def trilaterate(anchors, ranges, x0=None, prior=None, prior_sigma=None):
         raise ValueError(message)
     if kind == "coplanar" and seed is None:
         raise ValueError(message + " (give x0 or prior to pick one of the two mirror solutions)")
-    Ps, ds = pb.P[None], pb.d[None]
-    if m == 3:
-        X, ok = _solve_three(Ps, ds, seed, pb.sigma)
-        if not ok[0]:
-            raise ValueError(
-                "the three spheres do not meet, or the seed is too close to the anchors' plane "
-                "to pick one of the two mirror solutions"
-            )
-    else:
-        if x0 is not None:
-            X = seed[None].copy()
-        else:
-            X, ok = _linear_init(Ps, ds)
-            if not ok[0] and seed is not None:
-                X, ok = _seeded_start(Ps, seed, pb.sigma)
-                if not ok[0]:
-                    raise ValueError("the seed is too close to the anchors' plane to pick a side")
-        # Large-residual fixes (biased ranges) converge linearly, in rare epochs with a ratio
-        # ~0.97 (hundreds of iterations); a single fix can afford them.
-        X, _, _, conv, _ = _gauss_newton(Ps, ds, X, _GN_MAX_ITER_TRILATERATE)
-        if not conv[0]:
-            raise ValueError("Gauss-Newton did not converge (inconsistent ranges or a bad x0)")
-    rho, _ = _los(X, Ps)
-    residual = float(np.sum((ds - rho) ** 2) / m)
-    return X[0] + pb.origin, residual
+    use_seed = seed is not None
+    seed = seed if use_seed else np.zeros(3)
+    use_sigma = pb.sigma is not None
+    sigma = pb.sigma if use_sigma else np.ones(3)
+    X = np.empty(3)
+    status, residual = _k.trilaterate_fix(
+        pb.P, pb.d, seed, x0 is not None, seed, use_seed, sigma, use_sigma, X
+    )
+    if status == _k.THREE_SPHERES_FAILED:
+        raise ValueError(
+            "the three spheres do not meet, or the seed is too close to the anchors' plane "
+            "to pick one of the two mirror solutions"
+        )
+    if status == _k.SEED_AMBIGUOUS:
+        raise ValueError("the seed is too close to the anchors' plane to pick a side")
+    if status == _k.NOT_CONVERGED:
+        raise ValueError("Gauss-Newton did not converge (inconsistent ranges or a bad x0)")
+    assert status == _k.OK, status
+    return X + pb.origin, float(residual)
 
 
 def gdop(anchors, position):
@@ -1053,5 +723,4 @@ def gdop(anchors, position):
             f"need anchors (n, 3) and position (3,), got {anchors.shape} and {position.shape}"
         )
     A = anchors[np.all(np.isfinite(anchors), axis=1)]
-    _, U = _los(position[None], A[None])
-    return float(_gdop_of_normal(_normal_matrix(U))[0])
+    return float(_k.gdop_at(np.ascontiguousarray(A), np.ascontiguousarray(position)))
