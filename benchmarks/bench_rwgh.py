@@ -1,7 +1,9 @@
 """Time and score classic vs improved RWGH (fgnav.nlos.trilateration) on random 9-wingman epochs.
 
-Usage: ``python benchmarks/bench_rwgh.py [--epochs 200] [--seed 0]``. Target: improved RWGH under
-2 ms per epoch at n = 9 (vectorised numpy, one core). Prints
+Usage: ``python benchmarks/bench_rwgh.py [--epochs 200] [--seed 0]``. Targets at n = 9, one core:
+improved RWGH <= 300 us and classic <= 600 us per epoch (median). Measured on the 2-core machine
+with the numba kernels (two runs): improved 172-174 us, classic 372-379 us, ratio 2.2; the
+batched numpy solver they replaced took 2.0 ms and 3.5 ms. Prints
 
 * wall time per epoch [us] of classic and improved RWGH, measured interleaved in the same run
   (each epoch timed ``--repeat`` times, the minimum kept, as ``timeit`` advises), and their ratio;
@@ -26,6 +28,7 @@ import numpy as np
 from fgnav.nlos.trilateration import gdop, improved_rwgh, rwgh, trilaterate
 
 UWB_SD_M = 0.15
+TARGET_US = {"improved": 300.0, "classic": 600.0}  # per epoch, median, n = 9
 THESIS_TABLE_6_1_RMSE_M = {2: 2.56, 4: 2.01, 6: 1.62, 8: 1.47, 10: 1.45}
 
 
@@ -125,10 +128,14 @@ def main() -> None:
         )
     ratio_mean = t["classic"].mean() / t["improved"].mean()
     ratio_median = np.median(t["classic"]) / np.median(t["improved"])
+    met = {name: np.median(t[name]) <= TARGET_US[name] * 1e-6 for name in TARGET_US}
     print(
-        f"  classic / improved: {ratio_mean:.2f} (means), {ratio_median:.2f} (medians); "
-        f"target improved < 2000 us: {'met' if np.median(t['improved']) < 2e-3 else 'NOT met'}"
-        " (median)"
+        f"  classic / improved: {ratio_mean:.2f} (means), {ratio_median:.2f} (medians); targets "
+        + ", ".join(
+            f"{name} <= {TARGET_US[name]:.0f} us: {'met' if met[name] else 'NOT met'}"
+            for name in TARGET_US
+        )
+        + " (median)"
     )
 
     # ---- accuracy ---------------------------------------------------------------------------

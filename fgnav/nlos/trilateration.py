@@ -139,6 +139,19 @@ minimum-residual choice go to the first subset in that order. This makes the res
 invariant even with ``min_subset = 3``, where all exact-fit residuals tie; the primary key is
 geometric, so the order does not secretly favour short (LOS-looking) ranges.
 
+Implementation and cost
+-----------------------
+Input checks, the canonical order, the weights and the result are numpy; all subset solves of
+an epoch run in one call of a numba kernel (:mod:`fgnav.nlos._rwgh_kernels`), one subset after
+the other, with the arithmetic of the batched numpy solver it replaced (each size's subsets at
+once). That solver is kept in ``tests/test_rwgh.py`` as the kernels' reference: same subsets,
+flags and fallbacks, positions to rounding (< 1e-9 m). At n = 9 (``benchmarks/bench_rwgh.py``,
+one core of the 2-core development machine) an epoch takes ~175 us with improved RWGH and
+~375 us with classic (medians; the kernel itself ~70 / ~200 us, the rest is numpy around it),
+against 2.0 / 3.5 ms with the batched numpy solver, whose ~35 batched Gauss-Newton iterations
+per epoch cost mostly numpy call overhead. The first call compiles the kernels (~10 s; numba
+caches them on disk).
+
 References
 ----------
 Chen, P.-C. (1999). A non-line-of-sight error mitigation algorithm in location estimation.
