@@ -1,7 +1,8 @@
 """Trilateration and residual weighting (fgnav.nlos.trilateration).
 
 Tiers: closed forms (GDOP, solve counts, chi-square gate constant), noise-free exactness, NLOS
-suppression statistics over seeded trials, invariance properties (hypothesis), degenerate input.
+suppression statistics over seeded trials, invariance properties (hypothesis), degenerate input,
+and an independent reference: the batched numpy implementation that the numba kernels replaced.
 """
 
 from __future__ import annotations
