@@ -96,6 +96,51 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
         vals_c.insert(key, float(b[e - 2 + j]))
     assert fc.error(vals_c) < 1e-3
     assert C_M_PER_S * abs(b[e] - 2 * b[e - 1] + b[e - 2]) < 1e-6
+    # The two-state clock ("drift" model): the transition factor at the true [bias, drift] of
+    # two epochs is ~0 (noise-free clock, process noise floored at 1e-30 s^2/s), and the
+    # Doppler factor on the back key b - T d and the bias key is ~0 at truth.
+    T = 1.0 / s.gnss.rate_hz
+    d = ds.truth_clock_drift[u]
+    M = model.clock_state_matrix(T)
+    F = np.array([[1.0, T], [0.0, 1.0]])
+    kc = [K.clock_key(u, 20), K.clock_back_key(u, 20), K.clock_key(u, 21),
+          K.clock_back_key(u, 21)]
+    z = [b[e - 1], b[e - 1] - T * d[e - 1], b[e], b[e] - T * d[e]]
+    ft = model.clock_gaussian_factor(kc, list(-(F @ M).T) + list(M.T), np.zeros(2),
+                                     model.clock_process_noise(s, T), at=z)
+    vals_t = gtsam.Values()
+    for key, zj in zip(kc, z, strict=True):
+        vals_t.insert(key, float(zj))
+    assert ft.error(vals_t) < 1e-3
+    vals.insert(K.clock_back_key(u, 1), float(b[e] - T * d[e]))
+    for si in vis:
+        sat, satv = ds.gnss_sat_ecef[e, si], ds.gnss_sat_vel_ecef[e, si]
+        rate = ds.gnss_prr[u, e, si] + model.sagnac_rate_mps(sat, satv, r_rx, v_rx)
+        fd = gtsam.DopplerFactorArm(K.pose_key(u, 1), K.vel_key(u, 1), K.clock_back_key(u, 1),
+                                    K.clock_key(u, 1), rate, -1.0, sat, satv, r_rx, np.zeros(3),
+                                    frame.ecef_T_nav, np.zeros(3), T, 0.0, nm)
+        assert abs(fd.unwhitenedError(vals)[0]) < 1e-5  # 10 um/s
+
+
+def test_clock_gaussian_factor_is_the_gaussian():
+    """The four-key clock factor (HessianFactor summed from three-key pieces) has the cost
+    0.5 r^T C^-1 r of r = sum_i A_i x_i - mean, and the exact two-state process noise."""
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((2, 4))
+    mean = rng.standard_normal(2)
+    C = np.array([[2.0, 0.5], [0.5, 1.0]])
+    keys = [K.clock_key(0, j) for j in range(2)] + [K.clock_back_key(0, j) for j in range(2)]
+    x = rng.standard_normal(4)
+    f = model.clock_gaussian_factor(keys, list(A.T), mean, C, at=x + rng.standard_normal(4))
+    vals = gtsam.Values()
+    for key, xi in zip(keys, x, strict=True):
+        vals.insert(key, float(xi))
+    r = A @ x - mean
+    assert f.error(vals) == pytest.approx(0.5 * r @ np.linalg.solve(C, r), rel=1e-12)
+    s = load_scenario("quick")
+    sf, sg = s.gnss.clock_bias_rpsd**2, s.gnss.clock_drift_rpsd**2
+    Q = model.clock_process_noise(s, 2.0)
+    assert Q == pytest.approx(np.array([[2 * sf + 8 * sg / 3, 2 * sg], [2 * sg, 2 * sg]]))
 
 
 def test_noise_free_graph_reproduces_truth(noise_free_ds):
@@ -142,10 +187,11 @@ def test_host_graph_agrees_with_ekf_one_wingman_los():
 
 
 def test_indeterminant_system_is_caught_and_recovered():
-    """With the exact clock sigma, Cholesky meets an indeterminant system (measured at the
-    third keyframe); the run records it, rebuilds with QR, and finishes accurately."""
+    """With the implicit-drift clock at its exact sigma, Cholesky meets an indeterminant system
+    (measured at the third keyframe); the run records it, rebuilds with QR, and finishes accurately."""
     ds = simulate(load_scenario("quick", ["uwb.nlos_links=0"], duration_s=70.0))
-    out = run_graph(ds, GraphConfig(clock_sd_floor_s=0.0, factorization="CHOLESKY"), "host")
+    out = run_graph(ds, GraphConfig(clock_model="second-difference", clock_sd_floor_s=0.0,
+                                    factorization="CHOLESKY"), "host")
     fails = out.info["failures"]
     assert fails and fails[0]["kind"] == "indeterminant"
     assert fails[0]["key"].startswith(("b[", "c[", "x[", "v["))

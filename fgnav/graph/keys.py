@@ -6,6 +6,7 @@
 | ``vel_key(u, k)``   | Vector3 | velocity in the tangent frame [m/s] |
 | ``bias_key(u, k)``  | imuBias.ConstantBias | IMU biases ([acc, gyro]) |
 | ``clock_key(u, k)`` | double | receiver clock bias [s] (gtsam's GNSS factors want seconds) |
+| ``clock_back_key(u, k)`` | double | ``b_k - T d_k`` [s]: the clock bias at t_k extrapolated back by ``T`` (the keyframe interval) with the drift ``d_k`` at t_k (:func:`fgnav.graph.model.clock_process_factor`) |
 | ``point_key(u, k)`` | Point3 | wingman ``u``'s position as seen by the host-centric graph [m] |
 
 UAV labels are ``'a' + u`` (u < 26).
@@ -15,10 +16,10 @@ from __future__ import annotations
 
 import gtsam
 
-__all__ = ["pose_key", "vel_key", "bias_key", "clock_key", "point_key", "describe_key",
+__all__ = ["pose_key", "vel_key", "bias_key", "clock_key", "clock_back_key", "point_key", "describe_key",
            "TYPE_CHARS"]
 
-TYPE_CHARS = ("x", "v", "b", "c", "l")
+TYPE_CHARS = ("x", "v", "b", "c", "d", "l")
 _BASE = ord("a")
 
 
@@ -42,6 +43,10 @@ def bias_key(uav: int, k: int) -> int:
 
 def clock_key(uav: int, k: int) -> int:
     return _key("c", uav, k)
+
+
+def clock_back_key(uav: int, k: int) -> int:
+    return _key("d", uav, k)
 
 
 def point_key(uav: int, k: int) -> int:

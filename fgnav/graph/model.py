@@ -31,7 +31,8 @@ from fgnav.scenario import Scenario
 
 __all__ = ["TangentFrame", "imu_params", "bias_prior_sigmas", "range_noise", "KERNELS",
            "sagnac_m", "sagnac_rate_mps", "clock_second_difference_sd_s", "doppler_sigma_mps",
-           "linear_clock_factor"]
+           "linear_clock_factor", "clock_process_noise", "clock_state_matrix",
+           "clock_gaussian_factor"]
 
 
 @dataclass(frozen=True)
@@ -212,3 +213,82 @@ def linear_clock_factor(keys, coeffs, sd: float):
         args += [k, np.array([[float(c)]])]
     jf = gtsam.JacobianFactor(*args, np.zeros(1), model)
     return gtsam.LinearContainerFactor(jf, lin)
+
+
+def clock_process_noise(s: Scenario, dt_s: float) -> np.ndarray:
+    """Discrete process noise (2, 2) of the two-state clock [bias s, drift s/s] over ``dt_s``.
+
+    Exact discretisation of the simulator's clock (bias random walk S_f = h0/2, drift random
+    walk S_g = 2 pi^2 h_-2; Brown & Hwang 2012, sec. 9.3), as in the EKF (fgnav.ekf.model):
+    ``[[S_f dt + S_g dt^3 / 3, S_g dt^2 / 2], [S_g dt^2 / 2, S_g dt]]``. Floors of 1e-30 s^2/s
+    keep it positive definite for a noise-free clock.
+    """
+    g = s.gnss
+    sf = max(g.clock_bias_rpsd**2, 1e-30)
+    sg = max(g.clock_drift_rpsd**2, 1e-30)
+    return np.array([[sf * dt_s + sg * dt_s**3 / 3.0, sg * dt_s**2 / 2.0],
+                     [sg * dt_s**2 / 2.0, sg * dt_s]])
+
+
+def clock_state_matrix(T_s: float) -> np.ndarray:
+    """M (2, 2) with [b_k, d_k] = M [c_k, e_k]: bias key c_k [s] and back key
+    e_k = b_k - T d_k [s] (:func:`fgnav.graph.keys.clock_back_key`).
+
+    gtsam's DopplerFactorArm has no drift key: it predicts the drift as the difference of two
+    clock keys over its ``dt``. Given (e_k, c_k) and dt = T, that is (c_k - e_k) / T = d_k, the
+    drift at t_k that the receiver measures, not the mean drift over the last interval, so the
+    Doppler factor keeps the measurement sigma and needs no inflation.
+    """
+    return np.array([[1.0, 0.0], [1.0 / T_s, -1.0 / T_s]])
+
+
+def clock_gaussian_factor(keys, blocks, mean, cov, at=None):
+    """The linear factor sum_i blocks[i] x_i ~ N(mean, cov) on double keys (blocks (m,) each),
+    in C++ (a ``LinearContainerFactor``, as :func:`linear_clock_factor`), held around the
+    values ``at`` (n,) (default 0).
+
+    The Python wrapper builds JacobianFactors of at most three keys and the clock transition
+    has four, so the factor is carried as its information form: the ``HessianFactor`` of
+    ``G = B^T B``, ``g = B^T b``, ``f = b^T b`` (B, b whitened by cov = L L^T), summed by
+    ``HessianFactor(GaussianFactorGraph)`` from pieces of at most three keys (the pieces alone
+    need not be positive semi-definite, their sum is). The information form evaluates the
+    residual as a difference of squares, so the factor is stored around ``at`` (the predicted
+    clock): with whitened Jacobians ~1e9 / s and clock values ~1e-6 s, around 0 the terms
+    would be (1e3)^2 larger than the residual itself.
+    """
+    keys = list(keys)
+    n = len(keys)
+    L = np.linalg.cholesky(np.asarray(cov, dtype=float))
+    B = np.linalg.solve(L, np.column_stack([np.asarray(A, dtype=float) for A in blocks]))
+    x0 = np.zeros(n) if at is None else np.asarray(at, dtype=float)
+    b = np.linalg.solve(L, np.asarray(mean, dtype=float)) - B @ x0
+    G, g, f = B.T @ B, B.T @ b, float(b @ b)
+    if n > 4:
+        raise ValueError("clock_gaussian_factor takes at most four keys")
+    m11 = lambda x: np.array([[float(x)]])  # noqa: E731
+    v1 = lambda x: np.array([float(x)])  # noqa: E731
+    m = min(n, 3)
+    gg = gtsam.GaussianFactorGraph()
+    # keys 0..m-1 with all their blocks and the constant
+    if m == 1:
+        gg.push_back(gtsam.HessianFactor(keys[0], m11(G[0, 0]), v1(g[0]), f))
+    elif m == 2:
+        gg.push_back(gtsam.HessianFactor(keys[0], keys[1], m11(G[0, 0]), m11(G[0, 1]),
+                                         v1(g[0]), m11(G[1, 1]), v1(g[1]), f))
+    else:
+        gg.push_back(gtsam.HessianFactor(keys[0], keys[1], keys[2], m11(G[0, 0]),
+                                         m11(G[0, 1]), m11(G[0, 2]), v1(g[0]), m11(G[1, 1]),
+                                         m11(G[1, 2]), v1(g[1]), m11(G[2, 2]), v1(g[2]), f))
+    if n == 4:
+        # blocks (0, 3), (1, 3), (3, 3) and g[3]; then (2, 3)
+        z = m11(0.0)
+        gg.push_back(gtsam.HessianFactor(keys[0], keys[1], keys[3], z, z, m11(G[0, 3]),
+                                         v1(0.0), z, m11(G[1, 3]), v1(0.0), m11(G[3, 3]),
+                                         v1(g[3]), 0.0))
+        gg.push_back(gtsam.HessianFactor(keys[2], keys[3], z, m11(G[2, 3]), v1(0.0), z,
+                                         v1(0.0), 0.0))
+    hf = gtsam.HessianFactor(gg)
+    lin = gtsam.Values()
+    for k, xk in zip(keys, x0, strict=True):
+        lin.insert(k, float(xk))
+    return gtsam.LinearContainerFactor(hf, lin)

@@ -5,11 +5,15 @@ Graph per UAV u (keyframes k at ``GraphConfig.keyframe_hz``, GNSS epochs on keyf
 
 * ``CombinedImuFactor`` x(u,k-1), v, b -> x(u,k), v, b from the 100 Hz IMU (:mod:`.model`);
 * per tracked satellite ``PseudorangeFactorArm`` on x(u,k), c(u,k) and ``DopplerFactorArm`` on
-  x(u,k), v(u,k), c(u,k-1), c(u,k) (pseudorange rate in m/s: wavelength -1), with
+  x(u,k), v(u,k), d(u,k), c(u,k) (pseudorange rate in m/s: wavelength -1), with
   ``ecef_T_nav``;
-* clock: a prior on c(u,0), a first-difference prior (drift) on c(u,0), c(u,1), and linear
-  second-difference factors b_k - 2 b_{k-1} + b_{k-2} (the two-state clock with the drift
-  implicit; :func:`.model.clock_second_difference_sd_s`);
+* clock (``GraphConfig.clock_model = "drift"``): the two-state clock [b_k, d_k] carried by the
+  bias key c(u,k) = b_k and the back key d(u,k) = b_k - T d_k (T the keyframe interval), so
+  the Doppler factor's (c - d) / T is the drift at t_k; a prior on [b_0, d_0] and the exact
+  transition [b_k, d_k] = F [b_{k-1}, d_{k-1}] + w, w ~ N(0, Q) as linear factors
+  (:func:`.model.clock_process_noise`, :func:`.model.clock_gaussian_factor`). The former
+  ``"second-difference"`` model (drift implicit in consecutive biases, Doppler sigma inflated,
+  clock sigma floored) is kept for comparison;
 * initial priors from the dataset's initial solution and the scenario's ``init`` sigmas.
 
 Cooperation:
@@ -86,8 +90,19 @@ class GraphConfig:
         treated as diverging.
     covariance : bool
         Read each keyframe's position covariance (``marginalCovariance`` of the newest pose).
+    clock_model : str
+        ``"drift"`` (default): the exact two-state clock with a drift carried by the back key
+        (module docstring), Doppler at its own sigma. Measured against ``"second-difference"``
+        on 600 s runs (seeds 1-3), GNSS only, host with 8 satellites: causal 3D RMSE
+        0.436 / 1.348 / 0.922 m against 0.682 / 1.461 / 1.273 m, equal to the TC EKF's
+        0.435 / 1.362 / 0.919 m; no Cholesky failure with the exact sigmas.
+        ``"second-difference"``: b_k - 2 b_{k-1} + b_{k-2} factors (sigma
+        :func:`.model.clock_second_difference_sd_s`, floored by ``clock_sd_floor_s``) and
+        Doppler on (c(k-1), c(k)) with :func:`.model.doppler_sigma_mps`. That model loses
+        information twice: the Doppler's mean-drift error is common to all satellites but is
+        counted as independent per satellite, and the floor (3 m) lets the drift wander.
     clock_sd_floor_s : float
-        Floor of the clock second-difference sigma [s]. The clock model's own sigma (6.8e-10 s,
+        ``"second-difference"`` only: floor of the clock second-difference sigma [s]. The clock model's own sigma (6.8e-10 s,
         0.2 m, for the default TCXO) next to the pseudoranges' c / sigma = 1e8 s^-1 Jacobians
         spans more than 1e16 in information and Cholesky reports an indeterminant system
         (measured at the third keyframe). 1e-8 s (3 m) removes every failure at no measured
@@ -115,6 +130,7 @@ class GraphConfig:
     covariance: bool = True
     clock_sd_floor_s: float = 1e-8
     wingman_error_tau_s: float = 60.0
+    clock_model: str = "drift"
 
 
 class GraphFailure(RuntimeError):
@@ -174,9 +190,19 @@ class _Builder:
         self.sigma_dop = model.doppler_sigma_mps(self.s, self.kf_dt)
         self.sigma_uwb = self.s.uwb.sigma_m
         self.pr_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_pr, 1e-3))
-        self.dop_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_dop, 1e-4))
         self.clk2_sd = max(model.clock_second_difference_sd_s(self.s, self.kf_dt),
                            cfg.clock_sd_floor_s)
+        if cfg.clock_model not in ("drift", "second-difference"):
+            raise ValueError(f"clock_model must be 'drift' or 'second-difference', got"
+                             f" {cfg.clock_model!r}")
+        self.drift_clock = cfg.clock_model == "drift"
+        if self.drift_clock:
+            self.sigma_dop = self.s.gnss.prr_sigma_mps
+            self.clk_M = model.clock_state_matrix(self.kf_dt)
+            F = np.array([[1.0, self.kf_dt], [0.0, 1.0]])
+            self.clk_FM = F @ self.clk_M
+            self.clk_Q = model.clock_process_noise(self.s, self.kf_dt)
+        self.dop_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_dop, 1e-4))
         self.lever = np.zeros(3)
         self.zero3 = np.zeros(3)
         self.factors_by_kf: list[list] = []
@@ -224,7 +250,8 @@ class _Builder:
         self.factors_by_kf[old] = None
         for u in self.uavs:
             for key in (K.pose_key(u, old), K.vel_key(u, old), K.bias_key(u, old),
-                        K.clock_key(u, old), K.point_key(u, old)):
+                        K.clock_key(u, old), K.clock_back_key(u, old),
+                        K.point_key(u, old)):
                 if self.values.exists(key):
                     self.values.erase(key)
                 self.timestamps.pop(key, None)
@@ -289,6 +316,9 @@ class _Builder:
                 vel = self._estimate("calculateEstimateVector", K.vel_key(u, k))
                 bias = self._estimate("calculateEstimateConstantBias", K.bias_key(u, k))
                 clk = self._estimate("calculateEstimateDouble", K.clock_key(u, k))
+                if self.drift_clock:
+                    clk = (clk, self._estimate("calculateEstimateDouble",
+                                               K.clock_back_key(u, k)))
                 self.est[u] = (pose, vel, bias, clk)
                 out_pos[j, k] = pose.translation()
                 out_vel[j, k] = vel
@@ -441,6 +471,15 @@ class _Builder:
                 vals.insert(vk, st.velocity())
                 vals.insert(bk, gtsam.imuBias.ConstantBias())
                 vals.insert(ck, float(ds.init_clock_bias_s[u]))
+                if self.drift_clock:
+                    g = s.gnss
+                    b0, d0 = float(ds.init_clock_bias_s[u]), float(ds.init_clock_drift[u])
+                    add(model.clock_gaussian_factor(
+                        [ck, K.clock_back_key(u, k)], list(self.clk_M.T), [b0, d0],
+                        np.diag([max(g.clock_bias_init_sd_s, 1e-12) ** 2,
+                                 max(g.clock_drift_init_sd, 1e-13) ** 2]),
+                        at=[b0, b0 - self.kf_dt * d0]), "prior")
+                    vals.insert(K.clock_back_key(u, k), b0 - self.kf_dt * d0)
                 host_track[u] = {ik: st.position()}
             else:
                 pose, vel, bias, clk = self.est[u]
@@ -463,7 +502,16 @@ class _Builder:
                 add(gtsam.CombinedImuFactor(K.pose_key(u, k - 1), K.vel_key(u, k - 1), xk, vk,
                                             K.bias_key(u, k - 1), bk, pim), "imu")
                 ck1 = K.clock_key(u, k - 1)
-                if k == 1:
+                if self.drift_clock:
+                    c1, q1 = clk
+                    d1 = (c1 - q1) / self.kf_dt
+                    keys4 = [ck1, K.clock_back_key(u, k - 1), ck, K.clock_back_key(u, k)]
+                    clk_pred = c1 + self.kf_dt * d1
+                    add(model.clock_gaussian_factor(
+                        keys4, list(-self.clk_FM.T) + list(self.clk_M.T), np.zeros(2),
+                        self.clk_Q, at=[c1, q1, clk_pred, c1]), "clock")
+                    vals.insert(K.clock_back_key(u, k), float(c1))
+                elif k == 1:
                     add(model.linear_clock_factor(
                         [ck1, ck], [-1.0, 1.0],
                         max(s.gnss.clock_drift_init_sd, 1e-12) * self.kf_dt), "clock")
@@ -478,7 +526,7 @@ class _Builder:
                 vals.insert(bk, bias)
                 vals.insert(ck, float(clk_pred))
             self._gnss_factors(u, k, pred[u], add)
-        if k > 0:
+        if k > 0 and not self.drift_clock:
             self.est_prev_clk = {u: self.est[u][3] for u in self.uavs}
         else:
             self.est_prev_clk = {}
@@ -561,9 +609,10 @@ class _Builder:
             meas = float(pr[si] + model.sagnac_m(sat[si], r_rx))
             add(gtsam.PseudorangeFactorArm(xk, ck, meas, sat[si], self.lever, self.ecef_T_nav,
                                            0.0, self.pr_noise), "gnss")
-            if self.cfg.use_doppler and k > 0 and np.isfinite(prr[si]):
+            if self.cfg.use_doppler and (k > 0 or self.drift_clock) and np.isfinite(prr[si]):
                 rate = float(prr[si] + model.sagnac_rate_mps(sat[si], satv[si], r_rx, v_rx))
-                add(gtsam.DopplerFactorArm(xk, K.vel_key(u, k), K.clock_key(u, k - 1), ck, rate,
+                ckp = (K.clock_back_key(u, k) if self.drift_clock else K.clock_key(u, k - 1))
+                add(gtsam.DopplerFactorArm(xk, K.vel_key(u, k), ckp, ck, rate,
                                            -1.0, sat[si], satv[si], r_rx, self.lever,
                                            self.ecef_T_nav, self.zero3, self.kf_dt, 0.0,
                                            self.dop_noise), "gnss")
@@ -627,6 +676,7 @@ def _threshold_map():
     tm.insert(("v", np.full(3, 0.5)))
     tm.insert(("b", np.full(6, 1e-3)))
     tm.insert(("c", np.array([1e-7])))
+    tm.insert(("d", np.array([1e-7])))
     tm.insert(("l", np.full(3, 1.0)))
     return tm
 
