@@ -153,6 +153,17 @@ def default_out_dir(ds) -> Path:
     return Path("results") / f"{ds.scenario.name}-{ds.scenario.seed}-{stamp}"
 
 
+def _check_warmup(duration_s: float, key: str) -> None:
+    """Errors are scored after the warm-up (:data:`fgnav.metrics.DEFAULT_WARMUP_S`): refuse a
+    run with no epoch after it before anything is computed."""
+    from fgnav.metrics import DEFAULT_WARMUP_S
+    from fgnav.scenario import ScenarioError
+
+    if duration_s <= DEFAULT_WARMUP_S:
+        raise ScenarioError(key, f"the run ({duration_s:g} s) must be longer than the"
+                            f" {DEFAULT_WARMUP_S:g} s warm-up after which errors are scored")
+
+
 def main_run(args) -> int:
     from fgnav.dataset import load_dataset
     from fgnav.pipelines import REGISTRY, resolve_names
@@ -175,7 +186,10 @@ def main_run(args) -> int:
                                 " SCENARIO and --set")
         ds = load_dataset(args.dataset)
     else:
-        ds = simulate(_load(args), progress=say)
+        scenario = _load(args)
+        _check_warmup(scenario.duration_s, "duration_s")
+        ds = simulate(scenario, progress=say)
+    _check_warmup(float(ds.t_gnss[-1]), "dataset")
     summary = describe_dataset(ds)
     print(summary)
     t0 = time.perf_counter()

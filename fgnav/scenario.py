@@ -337,8 +337,11 @@ class GraphSection:
                          lo_open=True)
     factorization: str = _f("CHOLESKY", "iSAM2 factorization", choices=("CHOLESKY", "QR"))
     relinearize_skip: int = _f(10, "iSAM2 relinearizeSkip", lo=1)
-    clock_sd_floor_s: float = _f(1e-8, "floor of the clock second-difference sigma [s]",
-                                 lo=0.0)
+    clock_model: str = _f("drift", "receiver clock model of the graphs: exact two-state"
+                          " ('drift') or the former implicit-drift one", choices=(
+                              "drift", "second-difference"))
+    clock_sd_floor_s: float = _f(1e-8, "floor of the clock second-difference sigma [s]"
+                                 " (clock_model 'second-difference' only)", lo=0.0)
 
 
 @dataclass(frozen=True)

@@ -104,6 +104,15 @@ def test_cli_exit_status_2_names_the_key(tmp_path, capsys):
     assert not (tmp_path / "x.npz").exists()
 
 
+def test_run_shorter_than_the_warmup_is_refused_up_front(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["run", "quick", "--duration", "30", "-q", "--no-figures", "--out", str(out)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "duration_s" in err and "warm-up" in err and "Traceback" not in err
+    assert not out.exists()
+
+
 def test_cli_subprocess_no_traceback(tmp_path):
     r = subprocess.run(
         [sys.executable, "-m", "fgnav.cli", "run", "quick", "--set", "gnss.host_visible=99"],

@@ -45,6 +45,7 @@ def graph_config(ctx: RunContext, solver: str, nlos: str) -> GraphConfig:
         relinearize_skip=g.relinearize_skip,
         kernel=nlos if nlos in ROBUST else None,
         kernel_width=g.kernel_width,
+        clock_model=g.clock_model,
         clock_sd_floor_s=g.clock_sd_floor_s,
         wingman_error_tau_s=ctx.ekf_cfg.wingman_error_tau_s,
     )

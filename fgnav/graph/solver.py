@@ -5,11 +5,15 @@ Graph per UAV u (keyframes k at ``GraphConfig.keyframe_hz``, GNSS epochs on keyf
 
 * ``CombinedImuFactor`` x(u,k-1), v, b -> x(u,k), v, b from the 100 Hz IMU (:mod:`.model`);
 * per tracked satellite ``PseudorangeFactorArm`` on x(u,k), c(u,k) and ``DopplerFactorArm`` on
-  x(u,k), v(u,k), c(u,k-1), c(u,k) (pseudorange rate in m/s: wavelength -1), with
+  x(u,k), v(u,k), d(u,k), c(u,k) (pseudorange rate in m/s: wavelength -1), with
   ``ecef_T_nav``;
-* clock: a prior on c(u,0), a first-difference prior (drift) on c(u,0), c(u,1), and linear
-  second-difference factors b_k - 2 b_{k-1} + b_{k-2} (the two-state clock with the drift
-  implicit; :func:`.model.clock_second_difference_sd_s`);
+* clock (``GraphConfig.clock_model = "drift"``): the two-state clock [b_k, d_k] carried by the
+  bias key c(u,k) = b_k and the back key d(u,k) = b_k - T d_k (T the keyframe interval), so
+  the Doppler factor's (c - d) / T is the drift at t_k; a prior on [b_0, d_0] and the exact
+  transition [b_k, d_k] = F [b_{k-1}, d_{k-1}] + w, w ~ N(0, Q) as linear factors
+  (:func:`.model.clock_process_noise`, :func:`.model.clock_gaussian_factor`). The former
+  ``"second-difference"`` model (drift implicit in consecutive biases, Doppler sigma inflated,
+  clock sigma floored) is kept for comparison;
 * initial priors from the dataset's initial solution and the scenario's ``init`` sigmas.
 
 Cooperation:
@@ -94,14 +98,23 @@ class GraphConfig:
         treated as diverging.
     covariance : bool
         Read each keyframe's position covariance (``marginalCovariance`` of the newest pose).
+    clock_model : str
+        ``"drift"`` (default): the exact two-state clock with a drift carried by the back key
+        (module docstring), Doppler at its own sigma. Measured against ``"second-difference"``
+        on 600 s runs (seeds 1-3), GNSS only, host with 8 satellites: causal 3D RMSE
+        0.436 / 1.348 / 0.922 m against 0.682 / 1.461 / 1.273 m, equal to the TC EKF's
+        0.435 / 1.362 / 0.919 m; no Cholesky failure with the exact sigmas.
+        ``"second-difference"``: b_k - 2 b_{k-1} + b_{k-2} factors (sigma
+        :func:`.model.clock_second_difference_sd_s`, floored by ``clock_sd_floor_s``) and
+        Doppler on (c(k-1), c(k)) with :func:`.model.doppler_sigma_mps`. That model loses
+        information twice: the Doppler's mean-drift error is common to all satellites but is
+        counted as independent per satellite, and the floor (3 m) lets the drift wander.
     clock_sd_floor_s : float
-        Floor of the clock second-difference sigma [s]. The clock model's own sigma (6.8e-10 s,
-        0.2 m, for the default TCXO) next to the pseudoranges' c / sigma = 1e8 s^-1 Jacobians
-        spans more than 1e16 in information and Cholesky reports an indeterminant system
-        (measured at the third keyframe). 1e-8 s (3 m) removes every failure at no measured
-        cost in RMSE (300 s runs on 8, 3 and 1 host satellites: within 2 mm of QR with the
-        exact sigma, which costs 1.6-2.5x more per update). 0 with factorization "QR" keeps
-        the exact model.
+        ``"second-difference"`` only: floor of the clock second-difference sigma [s]. That
+        model's own sigma (6.8e-10 s, 0.2 m, for the default TCXO) next to the pseudoranges'
+        c / sigma = 1e8 s^-1 Jacobians spans more than 1e16 in information and Cholesky
+        reports an indeterminant system (measured at the third keyframe); 1e-8 s (3 m)
+        removes the failures. 0 with factorization "QR" keeps that model exact.
     wingman_error_tau_s : float
         Correlation time [s] of the wingmen's solution errors in the host-centric graph (see
         ``_Builder._wingman_point``); 0 = the thesis' independent priors.
@@ -124,6 +137,7 @@ class GraphConfig:
     covariance: bool = True
     clock_sd_floor_s: float = 1e-8
     wingman_error_tau_s: float = 60.0
+    clock_model: str = "drift"
 
 
 RANGE_VAR_FLOOR_M2 = 1e-6
@@ -187,9 +201,19 @@ class _Builder:
         self.sigma_dop = model.doppler_sigma_mps(self.s, self.kf_dt)
         self.sigma_uwb = self.s.uwb.sigma_m
         self.pr_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_pr, 1e-3))
-        self.dop_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_dop, 1e-4))
         self.clk2_sd = max(model.clock_second_difference_sd_s(self.s, self.kf_dt),
                            cfg.clock_sd_floor_s)
+        if cfg.clock_model not in ("drift", "second-difference"):
+            raise ValueError(f"clock_model must be 'drift' or 'second-difference', got"
+                             f" {cfg.clock_model!r}")
+        self.drift_clock = cfg.clock_model == "drift"
+        if self.drift_clock:
+            self.sigma_dop = self.s.gnss.prr_sigma_mps
+            self.clk_M = model.clock_state_matrix(self.kf_dt)
+            F = np.array([[1.0, self.kf_dt], [0.0, 1.0]])
+            self.clk_FM = F @ self.clk_M
+            self.clk_Q = model.clock_process_noise(self.s, self.kf_dt)
+        self.dop_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_dop, 1e-4))
         self.lever = np.zeros(3)
         self.zero3 = np.zeros(3)
         self.factors_by_kf: list[list] = []
@@ -246,7 +270,8 @@ class _Builder:
         self.factors_by_kf[old] = None
         for u in self.uavs:
             for key in (K.pose_key(u, old), K.vel_key(u, old), K.bias_key(u, old),
-                        K.clock_key(u, old), K.point_key(u, old)):
+                        K.clock_key(u, old), K.clock_back_key(u, old),
+                        K.point_key(u, old)):
                 if self.values.exists(key):
                     self.values.erase(key)
                 self.timestamps.pop(key, None)
@@ -262,12 +287,15 @@ class _Builder:
     # -- sliding window ------------------------------------------------------------------
     def _boundary_keys(self, a: int) -> list[int]:
         """The variables that factors after keyframe ``a`` share with those up to ``a``: every
-        UAV's pose, velocity, bias and clock at ``a``, the clock at ``a - 1`` (second
-        differences) and the wingman points of ``a`` whose chains continue."""
+        UAV's pose, velocity, bias and clock keys at ``a`` (with the second-difference clock
+        model the bias at ``a - 1`` too) and the wingman points of ``a`` whose chains
+        continue."""
         keys = []
         for u in self.uavs:
             keys += [K.pose_key(u, a), K.vel_key(u, a), K.bias_key(u, a), K.clock_key(u, a)]
-            if a >= 1:
+            if self.drift_clock:
+                keys.append(K.clock_back_key(u, a))
+            elif a >= 1:
                 keys.append(K.clock_key(u, a - 1))
         keys += [K.point_key(w, a) for w, (kk, _) in self.last_point.items() if kk == a]
         return keys
@@ -408,6 +436,9 @@ class _Builder:
                 vel = self._estimate("calculateEstimateVector", K.vel_key(u, k))
                 bias = self._estimate("calculateEstimateConstantBias", K.bias_key(u, k))
                 clk = self._estimate("calculateEstimateDouble", K.clock_key(u, k))
+                if self.drift_clock:
+                    clk = (clk, self._estimate("calculateEstimateDouble",
+                                               K.clock_back_key(u, k)))
                 self.est[u] = (pose, vel, bias, clk)
                 out_pos[j, k] = pose.translation()
                 out_vel[j, k] = vel
@@ -546,7 +577,7 @@ class _Builder:
         ik = int(self.kf_idx[k])
         pred = {}
         host_track = {}  # uav -> {imu index: predicted tangent position}
-        clock = []  # (keys, coefficients, sigma) of this keyframe's linear clock factors
+        clock = []  # makers of this keyframe's clock factors, given a Values with their keys
         uwb_here = np.flatnonzero(self.kf_uwb == k)
         uwb_idx = set(int(self.uwb_idx[j]) for j in uwb_here)
         for u in self.uavs:
@@ -569,6 +600,15 @@ class _Builder:
                 vals.insert(vk, st.velocity())
                 vals.insert(bk, gtsam.imuBias.ConstantBias())
                 vals.insert(ck, float(ds.init_clock_bias_s[u]))
+                if self.drift_clock:
+                    g = s.gnss
+                    b0, d0 = float(ds.init_clock_bias_s[u]), float(ds.init_clock_drift[u])
+                    add(model.clock_gaussian_factor(
+                        [ck, K.clock_back_key(u, k)], list(self.clk_M.T), [b0, d0],
+                        np.diag([max(g.clock_bias_init_sd_s, 1e-12) ** 2,
+                                 max(g.clock_drift_init_sd, 1e-13) ** 2]),
+                        at=[b0, b0 - self.kf_dt * d0]), "prior")
+                    vals.insert(K.clock_back_key(u, k), b0 - self.kf_dt * d0)
                 host_track[u] = {ik: st.position()}
             else:
                 pose, vel, bias, clk = self.est[u]
@@ -591,27 +631,37 @@ class _Builder:
                 add(gtsam.CombinedImuFactor(K.pose_key(u, k - 1), K.vel_key(u, k - 1), xk, vk,
                                             K.bias_key(u, k - 1), bk, pim), "imu")
                 ck1 = K.clock_key(u, k - 1)
-                if k == 1:
-                    clock.append(([ck1, ck], [-1.0, 1.0],
-                                  max(s.gnss.clock_drift_init_sd, 1e-12) * self.kf_dt))
+                if self.drift_clock:
+                    c1, q1 = clk
+                    clk_pred = c1 + (c1 - q1)  # b_k = b_{k-1} + T d_{k-1}
+                    keys4 = [ck1, K.clock_back_key(u, k - 1), ck, K.clock_back_key(u, k)]
+                    blocks = list(-self.clk_FM.T) + list(self.clk_M.T)
+                    clock.append(lambda lin, keys4=keys4, blocks=blocks: (
+                        model.clock_gaussian_factor(keys4, blocks, np.zeros(2), self.clk_Q,
+                                                    at=lin)))
+                    vals.insert(K.clock_back_key(u, k), float(c1))
+                elif k == 1:
+                    clock.append(_linear_clock([ck1, ck], [-1.0, 1.0],
+                                               max(s.gnss.clock_drift_init_sd, 1e-12)
+                                               * self.kf_dt))
                     clk_pred = clk
                 else:
-                    clock.append(([K.clock_key(u, k - 2), ck1, ck], [1.0, -2.0, 1.0],
-                                  self.clk2_sd))
+                    clock.append(_linear_clock([K.clock_key(u, k - 2), ck1, ck],
+                                               [1.0, -2.0, 1.0], self.clk2_sd))
                     clk_pred = 2 * clk - self.est_prev_clk.get(u, clk)
                 vals.insert(xk, nxt.pose())
                 vals.insert(vk, nxt.velocity())
                 vals.insert(bk, bias)
                 vals.insert(ck, float(clk_pred))
             self._gnss_factors(u, k, pred[u], add)
-        if k > 0:
+        if k > 0 and not self.drift_clock:
             self.est_prev_clk = {u: self.est[u][3] for u in self.uavs}
         else:
             self.est_prev_clk = {}
         self._uwb_factors(k, uwb_here, host_track, pred, add, vals)
         self.values.insert(vals)
-        for keys, coeffs, sd in clock:  # linearised at the values they hold (no Python floats)
-            add(model.linear_clock_factor(keys, coeffs, sd, self.values), "clock")
+        for make in clock:  # linearised at the values they hold (no Python floats inserted)
+            add(make(self.values), "clock")
         self.n_factors += graph.size()
         return graph, vals, kinds, pred
 
@@ -690,9 +740,10 @@ class _Builder:
             meas = float(pr[si] + model.sagnac_m(sat[si], r_rx))
             add(gtsam.PseudorangeFactorArm(xk, ck, meas, sat[si], self.lever, self.ecef_T_nav,
                                            0.0, self.pr_noise), "gnss")
-            if self.cfg.use_doppler and k > 0 and np.isfinite(prr[si]):
+            if self.cfg.use_doppler and (k > 0 or self.drift_clock) and np.isfinite(prr[si]):
                 rate = float(prr[si] + model.sagnac_rate_mps(sat[si], satv[si], r_rx, v_rx))
-                add(gtsam.DopplerFactorArm(xk, K.vel_key(u, k), K.clock_key(u, k - 1), ck, rate,
+                ckp = (K.clock_back_key(u, k) if self.drift_clock else K.clock_key(u, k - 1))
+                add(gtsam.DopplerFactorArm(xk, K.vel_key(u, k), ckp, ck, rate,
                                            -1.0, sat[si], satv[si], r_rx, self.lever,
                                            self.ecef_T_nav, self.zero3, self.kf_dt, 0.0,
                                            self.dop_noise), "gnss")
@@ -758,6 +809,10 @@ class _Diverged(Exception):
     pass
 
 
+def _linear_clock(keys, coeffs, sd):
+    return lambda lin: model.linear_clock_factor(keys, coeffs, sd, lin)
+
+
 def _threshold_map():
     """Per-type relinearisation thresholds (every key letter covered, DESIGN.md): poses 0.01 rad
     / 0.5 m, velocities 0.5 m/s, biases 1e-3, clocks 1e-7 s (30 m), wingman points 1 m."""
@@ -766,6 +821,7 @@ def _threshold_map():
     tm.insert(("v", np.full(3, 0.5)))
     tm.insert(("b", np.full(6, 1e-3)))
     tm.insert(("c", np.array([1e-7])))
+    tm.insert(("d", np.array([1e-7])))
     tm.insert(("l", np.full(3, 1.0)))
     return tm
 
