@@ -17,7 +17,9 @@ then timed on it:
   method) -- or ``{"status": "skipped"}`` when no graph pipeline is registered.
 
 ``bench.json`` (written atomically) holds those sections, the ``ratios`` (graph / EKF wall
-time for pipelines of the same NLOS handling; the graph's ``detect``/``rwgh``/``irwgh``
+time for pipelines of the same NLOS handling, or against ``ekf:none`` -- the same raw ranges --
+for the graphs' own handlings such as robust kernels; a joint swarm graph against that EKF
+pipeline plus the wingmen's EKFs, which it replaces; the graph's ``detect``/``rwgh``/``irwgh``
 pipelines reuse the ranges cleaned by the EKF pipeline of the same name, run first, so their
 time excludes the NLOS processing and ``*:oracle`` gives the fair estimator-to-estimator
 ratio; improved / classic RWGH per-epoch time),
@@ -284,9 +286,17 @@ def _ratios(doc: dict) -> dict:
     ekf = doc["pipelines"]
     over = {}
     for name, g in graph.items():
-        ref = f"ekf:{name.split(':', 1)[1]}"
+        estimator, nlos = name.split(":", 1)
+        # The EKF pipeline of the same NLOS handling, or the raw-range one for the graphs'
+        # own handlings (kernels, flag, gnc): the same input data.
+        ref = f"ekf:{nlos}" if f"ekf:{nlos}" in ekf else "ekf:none"
         e = ekf.get(ref)
-        if g.get("status") == "ok" and e and e.get("status") == "ok":
+        if g.get("status") != "ok" or not e or e.get("status") != "ok":
+            continue
+        if estimator.startswith("swarm-"):  # the swarm graph replaces the wingmen's EKFs too
+            over[f"{name} / ({ref} + wingmen EKFs)"] = g["wall_s"] / (
+                e["wall_s"] + doc["wingmen_ekf"]["wall_s"])
+        else:
             over[f"{name} / {ref}"] = g["wall_s"] / e["wall_s"]
     ratios["graph_over_ekf_wall"] = over if over else None
     return ratios

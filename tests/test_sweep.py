@@ -307,3 +307,22 @@ def test_bench_writes_bench_json(tmp_path, capsys):
     rtf = doc["real_time_factors"]
     assert rtf["ekf:none"] == pytest.approx(70.0 / doc["pipelines"]["ekf:none"]["wall_s"])
     assert "total wall time" in capsys.readouterr().out
+
+
+def test_bench_graph_ratios_pick_the_ekf_of_the_same_input():
+    from fgnav.bench import _ratios
+
+    ok = {"status": "ok"}
+    doc = {
+        "rwgh": {"improved": {"median_us": 1.0, "mean_us": 1.0},
+                 "classic": {"median_us": 2.0, "mean_us": 2.0}},
+        "pipelines": {"ekf:none": {**ok, "wall_s": 4.0}, "ekf:irwgh": {**ok, "wall_s": 10.0}},
+        "wingmen_ekf": {"wall_s": 6.0},
+        "graph": {"pipelines": {"isam2:irwgh": {**ok, "wall_s": 20.0},
+                                "isam2:acauchy": {**ok, "wall_s": 12.0},
+                                "swarm-sliding:acauchy": {**ok, "wall_s": 50.0},
+                                "batch:gnc": {"status": "failed"}}},
+    }
+    over = _ratios(doc)["graph_over_ekf_wall"]
+    assert over == {"isam2:irwgh / ekf:irwgh": 2.0, "isam2:acauchy / ekf:none": 3.0,
+                    "swarm-sliding:acauchy / (ekf:none + wingmen EKFs)": 5.0}
