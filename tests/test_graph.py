@@ -12,6 +12,7 @@ from fgnav.constants import C_M_PER_S
 from fgnav.ekf import EkfConfig, run_cooperative, run_wingmen
 from fgnav.graph import keys as K
 from fgnav.graph import model
+from fgnav.graph import solver as solver_mod
 from fgnav.graph.solver import GraphConfig, run_graph
 from fgnav.metrics import position_metrics
 from fgnav.pipelines import RunContext, get
@@ -201,13 +202,17 @@ def test_host_graph_agrees_with_ekf_one_wingman_los():
     assert e_g == pytest.approx(e_ekf, rel=0.5)
 
 
-def test_indeterminant_system_is_caught_and_recovered():
+@pytest.mark.parametrize("solver", ["isam2", "sliding"])
+def test_indeterminant_system_is_caught_and_recovered(solver):
     """With the implicit-drift clock at its exact sigma, Cholesky meets an indeterminant system
     (measured at the third keyframe); the run records it, rebuilds with QR, and finishes
-    accurately."""
+    accurately -- the sliding window's re-anchorings included (they go on with QR)."""
     ds = simulate(load_scenario("quick", ["uwb.nlos_links=0"], duration_s=70.0))
-    out = run_graph(ds, GraphConfig(clock_model="second-difference", clock_sd_floor_s=0.0,
+    out = run_graph(ds, GraphConfig(solver=solver, window_s=10.0, fixed_lag_s=5.0,
+                                    clock_model="second-difference", clock_sd_floor_s=0.0,
                                     factorization="CHOLESKY"), "host")
+    if solver == "sliding":
+        assert out.info["reanchors"] == 6  # anchors at 10, ..., 60 s, each used 5 s later
     fails = out.info["failures"]
     assert fails and fails[0]["kind"] == "indeterminant"
     assert fails[0]["key"].startswith(("b[", "c[", "x[", "v["))
@@ -311,3 +316,62 @@ def test_sliding_window_isam2_follows_full_isam2(quick_ds, mode):
     assert diff[0] < 0.15 * e_full[0], (diff[0], e_full[0])  # the host
     assert np.allclose(e_slid, e_full, rtol=0.1), (e_slid, e_full)
     assert np.mean(e_slid) == pytest.approx(np.mean(e_full), rel=0.05)
+
+
+@pytest.mark.parametrize(("mode", "clock_model"), [
+    ("host", "drift"), ("host", "second-difference"), ("swarm", "drift")])
+def test_reanchoring_keeps_estimate_and_covariance(mode, clock_model):
+    """Near-linear case (noise-free IMU, small sensor noise, exact initial state, relinearised
+    every update, no wildfire threshold: the default 0.01 leaves ~1 cm unpropagated): a
+    re-anchoring replaces the history by its marginal, so the newest estimate
+    and the joint covariance of the newest pose and clock keys must not change. A boundary key
+    left out grows the covariance, information counted twice shrinks it. (The swarm with the
+    former second-difference clock keeps its covariances too, but its newest positions move by
+    up to 1.7 cm at a re-anchoring, measured and not explained; that model is not the
+    default.)"""
+    ds = simulate(load_scenario("quick", [
+        "imu.noise_free=true", "gnss.pr_sigma_m=0.3", "gnss.prr_sigma_mps=0.01",
+        "init.pos_sd_m=0.01", "init.vel_sd_mps=0.001", "init.att_sd_deg=[0.001, 0.001, 0.001]",
+        "uwb.nlos_links=0"], duration_s=40.0, seed=2))
+    ctx = RunContext(ds)
+    checks = []
+    orig = solver_mod._Builder._reanchor
+
+    def watched(self, k, a, prior):
+        keys = [K.pose_key(u, k) for u in self.uavs] + [K.clock_key(u, k) for u in self.uavs]
+        if self.drift_clock:
+            keys += [K.clock_back_key(u, k) for u in self.uavs]
+
+        def state():
+            cov = self.solver.jointMarginalCovariance(keys).fullMatrix()
+            pos = [self.solver.calculateEstimatePose3(K.pose_key(u, k)).translation()
+                   for u in self.uavs]
+            return np.array(pos), cov
+
+        before = state()
+        assert orig(self, k, a, prior)
+        checks.append((before, state()))
+        return True
+
+    solver_mod._Builder._reanchor = watched
+    try:
+        run_graph(ds, GraphConfig(solver="sliding", window_s=10.0, fixed_lag_s=5.0,
+                                  clock_model=clock_model, relinearize_threshold=0.01,
+                                  relinearize_skip=1, wildfire=1e-6), mode,
+                  wingmen=ctx.wingmen if mode == "host" else None,
+                  ranges=ds.uwb_range)
+    finally:
+        solver_mod._Builder._reanchor = orig
+    assert len(checks) == 3
+    for (p0, c0), (p1, c1) in checks:
+        assert np.max(np.linalg.norm(p1 - p0, axis=-1)) < 1e-3
+        sd0, sd1 = np.sqrt(np.diag(c0)), np.sqrt(np.diag(c1))
+        assert np.max(np.abs(sd1 / sd0 - 1.0)) < 5e-3, np.max(np.abs(sd1 / sd0 - 1.0))
+
+
+@pytest.mark.parametrize("bad", [dict(solver="slidng"), dict(batch_optimizer="gn"),
+                                 dict(kernel="cauchyy"), dict(window_s=0.0),
+                                 dict(clock_model="tcxo")])
+def test_graph_config_rejects_unknown_settings(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        GraphConfig(**bad)

@@ -1,6 +1,6 @@
-"""Graph pipelines in the registry: ``isam2:<nlos>``, ``batch:<nlos>``, ``fixedlag:<nlos>``
-(host-centric, thesis-equivalent) and ``swarm-isam2:<nlos>``, ``swarm-fixedlag:<nlos>``,
-``swarm-batch:<nlos>`` (joint swarm).
+"""Graph pipelines in the registry: ``isam2:<nlos>``, ``batch:<nlos>``, ``fixedlag:<nlos>``,
+``sliding:<nlos>`` (host-centric, thesis-equivalent) and ``swarm-isam2:<nlos>``,
+``swarm-fixedlag:<nlos>``, ``swarm-sliding:<nlos>``, ``swarm-batch:<nlos>`` (joint swarm).
 
 NLOS handling in the graph:
 
@@ -15,7 +15,8 @@ NLOS handling in the graph:
 
 ``isam2`` reports two rows: causal (the estimate of keyframe k read right after the update at k)
 and smoothed (the final iSAM2 estimate); ``batch`` reports its LM/GNC optimum (smoothed);
-``fixedlag`` reports causal only.
+``fixedlag`` and ``sliding`` (iSAM2 over a sliding window re-anchored on marginal priors, bounded
+memory) report causal only.
 """
 
 from __future__ import annotations

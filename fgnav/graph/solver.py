@@ -28,10 +28,11 @@ UWB epochs between keyframes (rule): every UWB sample j in (t_{k-1}, t_k] become
 factor at keyframe k, its range moved to t_k by the predicted change of the distance,
 ``r_j + (d_hat(t_k) - d_hat(t_j))``, with ``d_hat`` from the IMU prediction of the host (and of
 the wingman in the swarm graph, or its shared solution in the host graph). With a robust kernel
-each such sample is its own range factor, so the kernel acts on every UWB sample. With Gaussian
-ranges (cleaned, flagged, oracle) the samples of one link at one keyframe share one measurement
-function, and their inverse-variance mean is added as a single factor: exactly the same cost up to
-a constant, with a tenth of the factors (the NLOS processing has already seen every sample).
+(and for GNC, which weighs each factor) each such sample is its own range factor, so the kernel
+acts on every UWB sample. With Gaussian ranges (raw, cleaned, flagged, oracle) the samples of one
+link at one keyframe share one measurement function, and their inverse-variance mean is added as
+a single factor: exactly the same cost up to a constant, with a tenth of the factors (the NLOS
+processing has already seen every sample).
 
 Failures: an ``IndeterminantLinearSystemException`` (a ``RuntimeError`` in Python) or a
 diverging update (position jump > ``max_jump_m`` from the IMU prediction) is recorded with its
@@ -70,7 +71,7 @@ class GraphConfig:
     solver : str
         ``"isam2"`` (full history), ``"fixedlag"`` (``IncrementalFixedLagSmoother``),
         ``"sliding"`` (iSAM2 over a sliding window re-anchored on a marginal prior, see
-        ``_Builder._reanchor``) or ``"batch"`` (iSAM2 causal pass, then LM or GNC over
+        ``_Builder._slide``) or ``"batch"`` (iSAM2 causal pass, then LM or GNC over
         everything).
     batch_optimizer : str
         ``"lm"`` or ``"gnc"`` (``GncLMOptimizer``; UWB factors Gaussian, the others known
@@ -97,7 +98,7 @@ class GraphConfig:
         An update that moves the newest position more than this from its IMU prediction is
         treated as diverging.
     covariance : bool
-        Read each keyframe's position covariance (``marginalCovariance`` of the newest pose).
+        Read each keyframe's position covariances (one joint marginal over the newest poses).
     clock_model : str
         ``"drift"`` (default): the exact two-state clock with a drift carried by the back key
         (module docstring), Doppler at its own sigma. Measured against ``"second-difference"``
@@ -139,9 +140,27 @@ class GraphConfig:
     wingman_error_tau_s: float = 60.0
     clock_model: str = "drift"
 
+    def __post_init__(self):
+        for name, allowed in (("solver", SOLVERS), ("batch_optimizer", BATCH_OPTIMIZERS),
+                              ("factorization", ("CHOLESKY", "QR")),
+                              ("clock_model", ("drift", "second-difference"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"GraphConfig.{name} must be one of {list(allowed)}, got"
+                                 f" {getattr(self, name)!r}")
+        if self.kernel is not None and self.kernel not in model.KERNELS:
+            raise ValueError(f"GraphConfig.kernel must be None or one of"
+                             f" {list(model.KERNELS)}, got {self.kernel!r}")
+        for name in ("keyframe_hz", "fixed_lag_s", "window_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"GraphConfig.{name} must be > 0, got {getattr(self, name)!r}")
+
 
 RANGE_VAR_FLOOR_M2 = 1e-6
 """Floor of a range factor's variance [m^2] (sigma 1 mm): keeps noise-free ranges finite."""
+
+
+SOLVERS = ("isam2", "fixedlag", "sliding", "batch")
+BATCH_OPTIMIZERS = ("lm", "gnc")
 
 
 class GraphFailure(RuntimeError):
@@ -203,9 +222,6 @@ class _Builder:
         self.pr_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_pr, 1e-3))
         self.clk2_sd = max(model.clock_second_difference_sd_s(self.s, self.kf_dt),
                            cfg.clock_sd_floor_s)
-        if cfg.clock_model not in ("drift", "second-difference"):
-            raise ValueError(f"clock_model must be 'drift' or 'second-difference', got"
-                             f" {cfg.clock_model!r}")
         self.drift_clock = cfg.clock_model == "drift"
         if self.drift_clock:
             self.sigma_dop = self.s.gnss.prr_sigma_mps
@@ -217,13 +233,17 @@ class _Builder:
         self.lever = np.zeros(3)
         self.zero3 = np.zeros(3)
         self.factors_by_kf: list[list] = []
-        self.values = gtsam.Values()  # every value ever inserted (latest estimates on rebuild)
+        self.values = gtsam.Values()  # initial guesses of the values a rebuild may need
         self.failures: list[dict] = []
         self.est = {}  # uav -> (pose, vel, bias, clk)
         self.newest_pose = {}  # uav -> pose of the newest keyframe, after its update
         self.solver = None
+        self.factorization = cfg.factorization  # QR after a failure
         self.n_factors = 0
         self.n_uwb_samples = 0
+        # Gaussian ranges merge (module docstring); GNC weighs each sample, so it keeps them.
+        self.merge_ranges = cfg.kernel is None and not (cfg.solver == "batch"
+                                                        and cfg.batch_optimizer == "gnc")
         self.t_update = []
         self.t_cov = []
         self.timestamps = {}
@@ -249,6 +269,9 @@ class _Builder:
         return p
 
     def _new_solver(self, factorization=None):
+        """A new iSAM2 / fixed-lag smoother; ``factorization`` defaults to the one in use
+        (``cfg.factorization`` until a failure switched to QR)."""
+        factorization = factorization or self.factorization
         if self.cfg.solver == "fixedlag":
             return gtsam.IncrementalFixedLagSmoother(self.cfg.fixed_lag_s,
                                                      self._params(factorization))
@@ -287,9 +310,9 @@ class _Builder:
     # -- sliding window ------------------------------------------------------------------
     def _boundary_keys(self, a: int) -> list[int]:
         """The variables that factors after keyframe ``a`` share with those up to ``a``: every
-        UAV's pose, velocity, bias and clock keys at ``a`` (with the second-difference clock
-        model the bias at ``a - 1`` too) and the wingman points of ``a`` whose chains
-        continue."""
+        UAV's pose, velocity, IMU bias and clock keys at ``a`` (with the second-difference
+        clock model the clock bias at ``a - 1`` too) and the wingman points of ``a`` (their
+        Gauss-Markov chains may continue)."""
         keys = []
         for u in self.uavs:
             keys += [K.pose_key(u, a), K.vel_key(u, a), K.bias_key(u, a), K.clock_key(u, a)]
@@ -300,7 +323,7 @@ class _Builder:
         keys += [K.point_key(w, a) for w, (kk, _) in self.last_point.items() if kk == a]
         return keys
 
-    def _slide(self, k: int) -> None:
+    def _slide(self, k: int) -> bool:
         """Sliding-window iSAM2 (``solver = "sliding"``), called after the update at ``k``.
 
         Every ``window_s`` the joint marginal of the boundary variables at the newest keyframe
@@ -310,8 +333,13 @@ class _Builder:
         is started from that marginal (``LinearContainerFactor`` s, linearisation points
         fixed) and the factors after ``a``, so the history stays between ``fixed_lag_s`` and
         ``fixed_lag_s + window_s`` and no factor is counted twice. Causal estimates are those
-        read after each update, as for ``isam2``. A marginal gtsam cannot compute is skipped
-        (the window grows until the next anchor).
+        read after each update, as for ``isam2``; the next keyframe's prediction starts from
+        the re-anchored solver (returns True when it re-anchored). The fresh solver
+        relinearises the window at the current estimate while the marginal keeps the point it
+        was taken at, so the newest estimate can move at a re-anchoring (measured: 2-23 cm for
+        the host, up to 0.6 m for a wingman early in a run, < 0.4 mm in a well-initialised
+        run). A marginal gtsam cannot compute is skipped (the window grows until the next
+        anchor).
         """
         if k > 0 and k % self.period_kf == 0:
             keys = self._boundary_keys(k)
@@ -329,9 +357,13 @@ class _Builder:
                                    for i in range(joint.size()) if joint.at(i) is not None]
         a = k - self.lag_kf
         if a in self.pending:
-            self._reanchor(k, a, self.pending.pop(a))
+            return self._reanchor(k, a, self.pending.pop(a))
+        return False
 
-    def _reanchor(self, k: int, a: int, prior: list) -> None:
+    def _reanchor(self, k: int, a: int, prior: list) -> bool:
+        """Replace the solver by a fresh iSAM2 on the marginal ``prior`` of keyframe ``a`` and
+        the factors after it (see :meth:`_slide`); if gtsam fails on it, with the current
+        factorization and then with QR, the old solver is kept (recorded in ``failures``)."""
         graph = gtsam.NonlinearFactorGraph()
         for f in prior:
             graph.add(f)
@@ -339,8 +371,21 @@ class _Builder:
             for f, _ in self.factors_by_kf[kk]:
                 graph.add(f)
         vals = _subset_values(self.solver.calculateEstimate(), graph.keyVector())
-        solver = self._new_solver()
-        solver.update(graph, vals)
+        for factorization in dict.fromkeys((self.factorization, "QR")):
+            solver = self._new_solver(factorization)
+            try:
+                solver.update(graph, vals)
+            except RuntimeError as exc:
+                self.failures.append({"t_s": float(self.ds.t_imu[self.kf_idx[k]]),
+                                      "kind": "re-anchoring", "key": _key_from_message(str(exc)),
+                                      "message": " ".join(str(exc).split())[:300],
+                                      "recovery": f"{factorization} failed"})
+                continue
+            self.factorization = factorization
+            break
+        else:
+            self.failures[-1]["recovery"] = "anchor skipped, old solver kept"
+            return False
         self.solver = solver
         self.anchor = (a, prior)
         self.n_reanchors += 1
@@ -351,6 +396,7 @@ class _Builder:
                 if gtsam.LabeledSymbol(key).index() < a - 1]
         for key in drop:
             self.values.erase(key)
+        return True
 
     def _position_covariances(self, k: int, out_cov) -> None:
         """Tangent-frame position covariance of every UAV's newest pose into ``out_cov[:, k]``
@@ -383,6 +429,7 @@ class _Builder:
     def _rebuild(self, k: int, drop_measurements: bool):
         """A fresh QR solver fed with the whole history (fixed-lag: the lag window)."""
         self.solver = self._new_solver("QR")
+        self.factorization = "QR"
         graph = gtsam.NonlinearFactorGraph()
         t_min = self.ds.t_imu[self.kf_idx[k]] - (self.cfg.fixed_lag_s if self.cfg.solver
                                                  == "fixedlag" else np.inf)
@@ -431,24 +478,19 @@ class _Builder:
             t0 = time.perf_counter()
             self._solve_keyframe(k, graph, vals, stamps, pred)
             self.t_update.append(time.perf_counter() - t0)
+            self._read_estimates(k)
             for j, u in enumerate(self.uavs):
-                pose = self.newest_pose[u]  # read by _solve_keyframe's divergence check
-                vel = self._estimate("calculateEstimateVector", K.vel_key(u, k))
-                bias = self._estimate("calculateEstimateConstantBias", K.bias_key(u, k))
-                clk = self._estimate("calculateEstimateDouble", K.clock_key(u, k))
-                if self.drift_clock:
-                    clk = (clk, self._estimate("calculateEstimateDouble",
-                                               K.clock_back_key(u, k)))
-                self.est[u] = (pose, vel, bias, clk)
-                out_pos[j, k] = pose.translation()
-                out_vel[j, k] = vel
+                out_pos[j, k] = self.est[u][0].translation()
+                out_vel[j, k] = self.est[u][1]
             if self.cfg.covariance:
                 t0 = time.perf_counter()
                 self._position_covariances(k, out_cov)
                 self.t_cov.append(time.perf_counter() - t0)
             if self.cfg.solver == "sliding":
                 t0 = time.perf_counter()
-                self._slide(k)
+                if self._slide(k):  # the next prediction starts from the re-anchored solver
+                    self._jump(k, pred)
+                    self._read_estimates(k)
                 self.t_update[-1] += time.perf_counter() - t0
         runtime = time.perf_counter() - t_start
         t_kf = ds.t_imu[self.kf_idx]
@@ -472,6 +514,17 @@ class _Builder:
         for s in causal + (smoothed or []):
             s.info.update(info)
         return GraphRun(causal=causal, smoothed=smoothed, info=info)
+
+    def _read_estimates(self, k: int) -> None:
+        """``self.est[u]`` = (pose, velocity, bias, clock) of keyframe ``k`` for every UAV, the
+        poses from ``self.newest_pose`` (read by the divergence check)."""
+        for u in self.uavs:
+            vel = self._estimate("calculateEstimateVector", K.vel_key(u, k))
+            bias = self._estimate("calculateEstimateConstantBias", K.bias_key(u, k))
+            clk = self._estimate("calculateEstimateDouble", K.clock_key(u, k))
+            if self.drift_clock:
+                clk = (clk, self._estimate("calculateEstimateDouble", K.clock_back_key(u, k)))
+            self.est[u] = (self.newest_pose[u], vel, bias, clk)
 
     def _solution(self, u, t, pos_t, vel_t, cov_t, mode):
         R_et = self.frame.R_et
@@ -546,6 +599,9 @@ class _Builder:
                     if drop:
                         self.failures[-1]["recovery"] = "rebuild with QR without this" \
                                                         " keyframe's GNSS/UWB factors"
+                        # ... for good: later rebuilds and re-anchorings leave them out too.
+                        self.factors_by_kf[k] = [(f, kind) for f, kind in self.factors_by_kf[k]
+                                                 if kind not in ("gnss", "uwb")]
                     return
             except RuntimeError as exc:
                 self.failures.append({"t_s": tk, "kind": "rebuild failed",
@@ -592,10 +648,11 @@ class _Builder:
                 add(gtsam.PriorFactorConstantBias(bk, gtsam.imuBias.ConstantBias(),
                                                   gtsam.noiseModel.Diagonal.Sigmas(
                                                       model.bias_prior_sigmas(s))), "prior")
-                add(gtsam.PriorFactorDouble(ck, float(ds.init_clock_bias_s[u]),
-                                            gtsam.noiseModel.Isotropic.Sigma(
-                                                1, max(s.gnss.clock_bias_init_sd_s, 1e-12))),
-                    "prior")
+                if not self.drift_clock:  # the drift model's prior on [b0, d0] holds b0
+                    add(gtsam.PriorFactorDouble(ck, float(ds.init_clock_bias_s[u]),
+                                                gtsam.noiseModel.Isotropic.Sigma(
+                                                    1, max(s.gnss.clock_bias_init_sd_s, 1e-12))),
+                        "prior")
                 vals.insert(xk, st.pose())
                 vals.insert(vk, st.velocity())
                 vals.insert(bk, gtsam.imuBias.ConstantBias())
@@ -791,7 +848,7 @@ class _Builder:
                                                     else float(self.extra_var[i, m])),
                                RANGE_VAR_FLOOR_M2))
             self.n_uwb_samples += len(r_c)
-            if self.cfg.kernel is None and len(r_c) > 1:
+            if self.merge_ranges and len(r_c) > 1:
                 # Gaussian ranges sharing one measurement function: their sum of squares is
                 # that of the inverse-variance mean with variance 1 / sum(1 / var_j), plus a
                 # constant -- one factor, the same solution, a tenth of the factors.
