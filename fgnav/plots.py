@@ -69,10 +69,15 @@ def fig_errors(ds, results, ctx, out: Path):
 def fig_cdf(ds, results, ctx, out: Path):
     t = evaluation_times(ds, ctx.warmup_s)
     fig, ax = plt.subplots(figsize=(8, 5))
+    # One colour per pipeline (its smoothed row dashed), so no two curves share a style.
+    names = list(dict.fromkeys(r.name for r in results))
+    cmap = plt.get_cmap("tab10" if len(names) <= 10 else "tab20")
+    color = {n: cmap(i % cmap.N) for i, n in enumerate(names)}
     for r in results:
         e = np.linalg.norm(_host_errors(ds, r.host, t), axis=-1)
         x = np.sort(e)
-        ax.plot(x, np.arange(1, x.size + 1) / x.size, lw=1.2,
+        ax.plot(x, np.arange(1, x.size + 1) / x.size, lw=1.2, color=color[r.name],
+                ls="--" if r.mode == "smoothed" else "-",
                 label=f"{r.name}{' (' + r.mode + ')' if r.mode != 'causal' else ''}")
     ax.set_xscale("log")
     ax.set_xlabel("host 3D position error (m)")
