@@ -489,7 +489,7 @@ class _Builder:
             if self.cfg.solver == "sliding":
                 t0 = time.perf_counter()
                 if self._slide(k):  # the next prediction starts from the re-anchored solver
-                    self._jump(k, pred)
+                    self._read_poses(k)
                     self._read_estimates(k)
                 self.t_update[-1] += time.perf_counter() - t0
         runtime = time.perf_counter() - t_start
@@ -610,15 +610,17 @@ class _Builder:
         raise GraphFailure(f"graph unsolvable at t = {tk:.1f} s after recovery: "
                            f"{self.failures[-1]['message']}")
 
-    def _jump(self, k, pred) -> float:
-        """Largest distance of a newest position from its IMU prediction [m]; keeps the poses
-        read in ``self.newest_pose`` (the run reads them once per keyframe)."""
-        worst = 0.0
+    def _read_poses(self, k: int) -> None:
+        """``self.newest_pose[u]``: every UAV's pose estimate of keyframe ``k``."""
         for u in self.uavs:
-            pose = self._estimate("calculateEstimatePose3", K.pose_key(u, k))
-            self.newest_pose[u] = pose
-            worst = max(worst, float(np.linalg.norm(pose.translation() - pred[u].position())))
-        return worst
+            self.newest_pose[u] = self._estimate("calculateEstimatePose3", K.pose_key(u, k))
+
+    def _jump(self, k, pred) -> float:
+        """Largest distance of a newest position from its IMU prediction [m], after reading
+        the poses (:meth:`_read_poses`; the run uses them, read once per keyframe)."""
+        self._read_poses(k)
+        return max(float(np.linalg.norm(self.newest_pose[u].translation() - pred[u].position()))
+                   for u in self.uavs)
 
     def _build_keyframe(self, k):
         ds, cfg, s = self.ds, self.cfg, self.s
