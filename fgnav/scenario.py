@@ -342,6 +342,9 @@ class GraphSection:
                               "drift", "second-difference"))
     clock_sd_floor_s: float = _f(1e-8, "floor of the clock second-difference sigma [s]"
                                  " (clock_model 'second-difference' only)", lo=0.0)
+    imu_bias_model: str = _f("random-walk", "IMU biases of the graphs: CombinedImuFactor"
+                             " random walks, or ImuFactor with the accelerometer's exact"
+                             " Gauss-Markov transition", choices=("random-walk", "gauss-markov"))
 
 
 @dataclass(frozen=True)

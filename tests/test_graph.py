@@ -159,11 +159,77 @@ def test_keys_are_gtsam_labeled_symbols():
         K.pose_key(0, -1)
 
 
-def test_noise_free_graph_reproduces_truth(noise_free_ds):
+def test_wingman_error_chain_keeps_the_shared_covariance():
+    """The normalised Gauss-Markov chain gives each wingman point exactly the covariance the
+    wingman shares and its mean, also while that covariance shrinks (a converging filter) and
+    rotates; a chain e_k = phi e_{k-1} + w with var(w) = (1 - phi^2) P_k would keep ~phi^2 of
+    the start-up covariance."""
+    rng = np.random.default_rng(5)
+    n, phi = 40, float(np.exp(-1.0 / 60.0))
+    covs, means = [], []
+    for k in range(n):
+        Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+        d = np.array([25.0, 16.0, 36.0]) * np.exp(-k / 4.0) + np.array([0.1, 0.15, 0.3])
+        covs.append(Q @ np.diag(d) @ Q.T)
+        means.append(rng.standard_normal(3) * 100.0)
+    keys = [K.point_key(1, k) for k in range(n)]
+    L_inv = [np.linalg.inv(np.linalg.cholesky(C)) for C in covs]
+    factors = [gtsam.PriorFactorPoint3(keys[0], means[0],
+                                       gtsam.noiseModel.Gaussian.Covariance(covs[0]))]
+    for k in range(1, n):
+        factors.append(model.wingman_error_factor(keys[k - 1], keys[k], means[k - 1], means[k],
+                                                  L_inv[k - 1], L_inv[k], phi))
+    graph = gtsam.NonlinearFactorGraph()
+    vals = gtsam.Values()
+    for f in factors:
+        graph.add(f)
+    for key in keys:
+        vals.insert(key, np.zeros(3))
+    est = gtsam.LevenbergMarquardtOptimizer(graph, vals).optimize()
+    marg = gtsam.Marginals(graph, est)
+    for k in (1, 5, 20, n - 1):
+        assert marg.marginalCovariance(keys[k]) == pytest.approx(covs[k], rel=1e-6, abs=1e-9)
+        assert est.atPoint3(keys[k]) == pytest.approx(means[k], abs=1e-6)
+    # consecutive points are correlated by phi in normalised coordinates
+    J = marg.jointMarginalCovariance([keys[10], keys[11]]).fullMatrix()
+    C_norm = L_inv[11] @ J[3:, :3] @ L_inv[10].T
+    assert C_norm == pytest.approx(phi * np.eye(3), abs=1e-6)
+
+
+def test_gauss_markov_bias_transition_is_stationary():
+    """Accelerometer bias: exact first-order Gauss-Markov (variance stays sigma^2); gyro: random
+    walk with the Markov part's PSD (variance grows by 2 sigma^2 dt / tau per step)."""
+    s = load_scenario("quick")
+    dt, n = 1.0, 30
+    phi, sd = model.bias_transition(s, dt)
+    imu = s.imu
+    assert phi[:3] == pytest.approx(np.exp(-dt / imu.accel_markov_tau_s))
+    assert np.all(phi[3:] == 1.0)
+    s0 = model.bias_prior_sigmas(s)
+    keys = [K.bias_key(0, k) for k in range(n)]
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorConstantBias(keys[0], gtsam.imuBias.ConstantBias(),
+                                            gtsam.noiseModel.Diagonal.Sigmas(s0)))
+    vals = gtsam.Values()
+    for key in keys:
+        vals.insert(key, gtsam.imuBias.ConstantBias(np.full(3, 0.01), np.full(3, 1e-5)))
+    for k in range(1, n):
+        graph.add(model.bias_transition_factor(keys[k - 1], keys[k], phi, sd, vals))
+    est = gtsam.LevenbergMarquardtOptimizer(graph, vals).optimize()
+    var = np.diag(gtsam.Marginals(graph, est).marginalCovariance(keys[-1]))
+    assert var[:3] == pytest.approx(np.full(3, imu.accel_markov_sd_m_s2**2), rel=1e-6)
+    q_g = 2.0 * imu.gyro_markov_sd_rad_s**2 / imu.gyro_markov_tau_s
+    assert var[3:] == pytest.approx(s0[3:] ** 2 + (n - 1) * q_g * dt, rel=1e-6)
+    assert np.abs(est.atConstantBias(keys[-1]).vector()).max() < 1e-12
+
+
+@pytest.mark.parametrize("bias_model", ["random-walk", "gauss-markov"])
+def test_noise_free_graph_reproduces_truth(noise_free_ds, bias_model):
     ds = noise_free_ds
     ctx = RunContext(ds)
     ranges = ds.uwb_range
-    out = run_graph(ds, GraphConfig(), "host", wingmen=ctx.wingmen, ranges=ranges)
+    out = run_graph(ds, GraphConfig(imu_bias_model=bias_model), "host", wingmen=ctx.wingmen,
+                    ranges=ranges)
     for sol in (out.causal[0], out.smoothed[0]):
         m = position_metrics(sol, ds, warmup_s=0.0)
         assert m.rmse_3d_m < 1e-3, m  # 1 mm: noise-free sensors, exact models
@@ -371,7 +437,7 @@ def test_reanchoring_keeps_estimate_and_covariance(mode, clock_model):
 
 @pytest.mark.parametrize("bad", [dict(solver="slidng"), dict(batch_optimizer="gn"),
                                  dict(kernel="cauchyy"), dict(window_s=0.0),
-                                 dict(clock_model="tcxo")])
+                                 dict(clock_model="tcxo"), dict(imu_bias_model="markov")])
 def test_graph_config_rejects_unknown_settings(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         GraphConfig(**bad)

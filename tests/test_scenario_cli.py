@@ -168,3 +168,19 @@ def test_dataset_doc_lists_every_array():
     doc = (Path(__file__).resolve().parents[1] / "docs" / "dataset.md").read_text()
     for name, (shape, _) in ARRAYS.items():
         assert f"`{name}` | ({shape})" in doc, name
+
+
+def test_readme_lists_every_scenario_key():
+    import dataclasses
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    rows = {line.split("|")[1].strip().strip("`"): line for line in readme.splitlines()
+            if line.startswith("| `")}
+    s = scenario_from_dict({})
+    for f in dataclasses.fields(s):
+        sec = getattr(s, f.name)
+        if dataclasses.is_dataclass(sec):
+            assert f.name in rows, f"README's scenario-key table has no `{f.name}` row"
+            for g in dataclasses.fields(sec):
+                assert f"`{g.name}`" in rows[f.name], f"{f.name}.{g.name} missing in README"

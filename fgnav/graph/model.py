@@ -114,6 +114,67 @@ def imu_params(s: Scenario, n_gravity, omega_t, integration_cov: float):
     return p
 
 
+def imu_params_gm(s: Scenario, n_gravity, omega_t, integration_cov: float):
+    """``PreintegrationParams`` (white noises only) for ``ImuFactor`` with the biases carried
+    by :func:`bias_transition` factors (``GraphConfig.imu_bias_model = "gauss-markov"``)."""
+    imu = s.imu
+    p = gtsam.PreintegrationParams(np.asarray(n_gravity, dtype=float))
+    p.setGyroscopeCovariance(np.eye(3) * max(imu.gyro_arw_rpsd, 1e-12) ** 2)
+    p.setAccelerometerCovariance(np.eye(3) * max(imu.accel_vrw_rpsd, 1e-12) ** 2)
+    p.setIntegrationCovariance(np.eye(3) * integration_cov)
+    p.setOmegaCoriolis(np.asarray(omega_t, dtype=float))
+    return p
+
+
+def bias_transition(s: Scenario, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(phi (6,), sd (6,)) of the bias transition b_k = diag(phi) b_{k-1} + w, w ~ N(0,
+    diag(sd^2)), ConstantBias order [acc, gyro], over ``dt_s``.
+
+    Accelerometer: the IMU model's first-order Gauss-Markov bias, exact: phi = exp(-dt/tau),
+    var(w) = (1 - phi^2) sigma^2. Gyro: the constant drift plus a Gauss-Markov part in one key
+    cannot revert to an unknown constant, so it stays a random walk (phi = 1) with the
+    Markov part's PSD 2 sigma^2 / tau, as in :func:`imu_params`.
+    """
+    imu = s.imu
+    phi_a = math.exp(-dt_s / imu.accel_markov_tau_s)
+    var_a = max((1.0 - phi_a**2) * imu.accel_markov_sd_m_s2**2, 1e-16 * dt_s)
+    var_g = max(2.0 * imu.gyro_markov_sd_rad_s**2 / imu.gyro_markov_tau_s * dt_s,
+                1e-24 * dt_s)
+    return (np.r_[np.full(3, phi_a), np.ones(3)],
+            np.sqrt(np.r_[np.full(3, var_a), np.full(3, var_g)]))
+
+
+def bias_transition_factor(key_prev, key, phi, sd, lin: gtsam.Values):
+    """The linear factor b_k - diag(phi) b_{k-1} ~ N(0, diag(sd^2)) on two ConstantBias keys,
+    a ``LinearContainerFactor`` linearised at ``lin`` (a vector space: any point is exact)."""
+    b1 = lin.atConstantBias(key_prev).vector()
+    b2 = lin.atConstantBias(key).vector()
+    jf = gtsam.JacobianFactor(key_prev, -np.diag(phi), key, np.eye(6), -(b2 - phi * b1),
+                              gtsam.noiseModel.Diagonal.Sigmas(sd))
+    return gtsam.LinearContainerFactor(jf, lin)
+
+
+def wingman_error_factor(key_prev, key, p_prev, p, L_inv_prev, L_inv, phi: float):
+    """Linear factor of a wingman's solution error chain (host-centric graph).
+
+    The points l_{k-1} (``key_prev``), l_k (``key``) carry the wingman's shared positions
+    ``p_prev``, ``p`` (3,) with covariance square roots P = L L^T (``L_inv_prev``, ``L_inv``:
+    L^-1); the normalised errors z = L^-1 (l - p) follow z_k = phi z_{k-1} + w,
+    w ~ N(0, (1 - phi^2) I), so the error's marginal is the shared P at every point (the EKF's
+    consider-state transition, :func:`fgnav.ekf.kernels.consider_transition`). Whitened
+    residual ``(L_k^-1 (l_k - p_k) - phi L_{k-1}^-1 (l_{k-1} - p_{k-1})) / sqrt(1 - phi^2)``;
+    a ``LinearContainerFactor`` at 0 (exact: the factor is linear).
+    """
+    sq = math.sqrt(max(1.0 - phi**2, 1e-12))
+    A1, A2 = -(phi / sq) * np.asarray(L_inv_prev), np.asarray(L_inv) / sq
+    lin = gtsam.Values()
+    lin.insert(key_prev, np.zeros(3))
+    lin.insert(key, np.zeros(3))
+    jf = gtsam.JacobianFactor(key_prev, A1, key, A2, A2 @ p + A1 @ p_prev,
+                              gtsam.noiseModel.Unit.Create(3))
+    return gtsam.LinearContainerFactor(jf, lin)
+
+
 def bias_prior_sigmas(s: Scenario) -> np.ndarray:
     """Prior 1-sigma of ConstantBias [acc (3) m/s^2, gyro (3) rad/s]."""
     imu = s.imu

@@ -48,6 +48,7 @@ def graph_config(ctx: RunContext, solver: str, nlos: str) -> GraphConfig:
         kernel_width=g.kernel_width,
         clock_model=g.clock_model,
         clock_sd_floor_s=g.clock_sd_floor_s,
+        imu_bias_model=g.imu_bias_model,
         wingman_error_tau_s=ctx.ekf_cfg.wingman_error_tau_s,
     )
 

@@ -3,7 +3,8 @@ GNC). See :func:`run_graph`.
 
 Graph per UAV u (keyframes k at ``GraphConfig.keyframe_hz``, GNSS epochs on keyframes):
 
-* ``CombinedImuFactor`` x(u,k-1), v, b -> x(u,k), v, b from the 100 Hz IMU (:mod:`.model`);
+* ``CombinedImuFactor`` x(u,k-1), v, b -> x(u,k), v, b from the 100 Hz IMU (:mod:`.model`),
+  or with ``imu_bias_model = "gauss-markov"`` an ``ImuFactor`` and a linear bias transition;
 * per tracked satellite ``PseudorangeFactorArm`` on x(u,k), c(u,k) and ``DopplerFactorArm`` on
   x(u,k), v(u,k), d(u,k), c(u,k) (pseudorange rate in m/s: wavelength -1), with
   ``ecef_T_nav``;
@@ -21,7 +22,8 @@ Cooperation:
 * ``host`` (thesis-equivalent): at each keyframe, for each wingman with a usable range, a
   ``Point3`` l(i,k) with a ``PriorFactorPoint3`` from the wingman's own causal solution (mean,
   covariance) and ``RangeFactor3D`` x(0,k) -> l(i,k). Marginalising the point adds
-  e^T P_i e to the range variance: thesis sec. 4.3 without hand-written inflation;
+  e^T P_i e to the range variance: thesis sec. 4.3 without hand-written inflation. Consecutive
+  points of a wingman are linked by its error chain (``_Builder._wingman_point``);
 * ``swarm``: every UAV in one graph, ``RangeFactorPose3`` x(0,k) -> x(i,k).
 
 UWB epochs between keyframes (rule): every UWB sample j in (t_{k-1}, t_k] becomes its own range
@@ -119,6 +121,13 @@ class GraphConfig:
     wingman_error_tau_s : float
         Correlation time [s] of the wingmen's solution errors in the host-centric graph (see
         ``_Builder._wingman_point``); 0 = the thesis' independent priors.
+    imu_bias_model : str
+        ``"random-walk"`` (default): ``CombinedImuFactor``, biases as random walks
+        (:func:`.model.imu_params`). ``"gauss-markov"``: ``ImuFactor`` and a linear
+        transition factor per keyframe with the accelerometer bias' exact first-order
+        Gauss-Markov model, as in the EKF (:func:`.model.bias_transition`). Measured on
+        thesis_1sat, 600 s, seeds 1-3 (isam2:irwgh causal): 0.368 / 0.771 / 0.551 m against
+        0.367 / 0.770 / 0.550 m with random walks.
     """
 
     keyframe_hz: float = 1.0
@@ -139,11 +148,13 @@ class GraphConfig:
     clock_sd_floor_s: float = 1e-8
     wingman_error_tau_s: float = 60.0
     clock_model: str = "drift"
+    imu_bias_model: str = "random-walk"
 
     def __post_init__(self):
         for name, allowed in (("solver", SOLVERS), ("batch_optimizer", BATCH_OPTIMIZERS),
                               ("factorization", ("CHOLESKY", "QR")),
-                              ("clock_model", ("drift", "second-difference"))):
+                              ("clock_model", ("drift", "second-difference")),
+                              ("imu_bias_model", IMU_BIAS_MODELS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"GraphConfig.{name} must be one of {list(allowed)}, got"
                                  f" {getattr(self, name)!r}")
@@ -160,6 +171,7 @@ RANGE_VAR_FLOOR_M2 = 1e-6
 
 
 SOLVERS = ("isam2", "fixedlag", "sliding", "batch")
+IMU_BIAS_MODELS = ("random-walk", "gauss-markov")
 BATCH_OPTIMIZERS = ("lm", "gnc")
 
 
@@ -230,6 +242,8 @@ class _Builder:
             self.clk_FM = F @ self.clk_M
             self.clk_Q = model.clock_process_noise(self.s, self.kf_dt)
         self.dop_noise = gtsam.noiseModel.Isotropic.Sigma(1, max(self.sigma_dop, 1e-4))
+        self.gm_bias = cfg.imu_bias_model == "gauss-markov"
+        self.bias_phi, self.bias_sd = model.bias_transition(self.s, self.kf_dt)
         self.lever = np.zeros(3)
         self.zero3 = np.zeros(3)
         self.factors_by_kf: list[list] = []
@@ -248,7 +262,7 @@ class _Builder:
         self.t_cov = []
         self.timestamps = {}
         self._noise_cache = {}
-        self.last_point = {}  # wingman uav -> (keyframe, shared position) of its last point
+        self.last_point = {}  # wingman uav -> (keyframe, shared position, L^-1) of its last point
         # Sliding window: marginal priors taken at anchor keyframes, waiting to be used.
         self.anchor = None  # (keyframe a, prior factors) the current iSAM2 starts from
         self.pending = {}  # anchor keyframe -> prior factors
@@ -320,7 +334,7 @@ class _Builder:
                 keys.append(K.clock_back_key(u, a))
             elif a >= 1:
                 keys.append(K.clock_key(u, a - 1))
-        keys += [K.point_key(w, a) for w, (kk, _) in self.last_point.items() if kk == a]
+        keys += [K.point_key(w, a) for w, (kk, *_) in self.last_point.items() if kk == a]
         return keys
 
     def _slide(self, k: int) -> bool:
@@ -636,6 +650,7 @@ class _Builder:
         pred = {}
         host_track = {}  # uav -> {imu index: predicted tangent position}
         clock = []  # makers of this keyframe's clock factors, given a Values with their keys
+        linear = []  # and of its bias transition factors (imu_bias_model "gauss-markov")
         uwb_here = np.flatnonzero(self.kf_uwb == k)
         uwb_idx = set(int(self.uwb_idx[j]) for j in uwb_here)
         for u in self.uavs:
@@ -672,9 +687,14 @@ class _Builder:
             else:
                 pose, vel, bias, clk = self.est[u]
                 st0 = gtsam.NavState(pose, vel)
-                params = model.imu_params(s, self.frame.n_gravity(pose.translation()),
-                                          self.omega_t, cfg.integration_cov)
-                pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+                if self.gm_bias:
+                    params = model.imu_params_gm(s, self.frame.n_gravity(pose.translation()),
+                                                 self.omega_t, cfg.integration_cov)
+                    pim = gtsam.PreintegratedImuMeasurements(params, bias)
+                else:
+                    params = model.imu_params(s, self.frame.n_gravity(pose.translation()),
+                                              self.omega_t, cfg.integration_cov)
+                    pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
                 i0 = int(self.kf_idx[k - 1])
                 g, a = ds.imu_gyro[u], ds.imu_accel[u]
                 dt = ds.dt_imu
@@ -687,8 +707,17 @@ class _Builder:
                 track[ik] = nxt.position()
                 host_track[u] = track
                 pred[u] = nxt
-                add(gtsam.CombinedImuFactor(K.pose_key(u, k - 1), K.vel_key(u, k - 1), xk, vk,
-                                            K.bias_key(u, k - 1), bk, pim), "imu")
+                if self.gm_bias:
+                    add(gtsam.ImuFactor(K.pose_key(u, k - 1), K.vel_key(u, k - 1), xk, vk,
+                                        K.bias_key(u, k - 1), pim), "imu")
+                    bk1 = K.bias_key(u, k - 1)
+                    linear.append(lambda lin, b1=bk1, b2=bk: (
+                        model.bias_transition_factor(b1, b2, self.bias_phi, self.bias_sd, lin)))
+                    bv = self.bias_phi * bias.vector()
+                    bias = gtsam.imuBias.ConstantBias(bv[:3], bv[3:])
+                else:
+                    add(gtsam.CombinedImuFactor(K.pose_key(u, k - 1), K.vel_key(u, k - 1), xk,
+                                                vk, K.bias_key(u, k - 1), bk, pim), "imu")
                 ck1 = K.clock_key(u, k - 1)
                 if self.drift_clock:
                     c1, q1 = clk
@@ -721,6 +750,8 @@ class _Builder:
         self.values.insert(vals)
         for make in clock:  # linearised at the values they hold (no Python floats inserted)
             add(make(self.values), "clock")
+        for make in linear:
+            add(make(self.values), "bias")
         self.n_factors += graph.size()
         return graph, vals, kinds, pred
 
@@ -739,35 +770,38 @@ class _Builder:
         """The wingman's position variable l(w, k) with its factors (host-centric graph).
 
         ``wingman_error_tau_s = 0`` (the thesis' sec. 4.3): an independent prior N(p_w, P_w)
-        at every keyframe. ``> 0`` (default, as the EKF's consider states): the wingman's
-        solution error e_k = l_k - p_w,k is first-order Gauss-Markov, e_k = phi e_{k-1} + w,
-        phi = exp(-dt / tau), var(w) = (1 - phi^2) P_k, written as the linear factor
-        l_k - phi l_{k-1} = p_w,k - phi p_w,k-1 + w, with a prior N(p_w, P_w) at the start of
-        each chain. Repeated keyframes then cannot count the same slowly varying wingman
-        error as fresh information.
+        at every keyframe. ``> 0`` (default): the wingman's solution error e_k = l_k - p_w,k
+        follows the EKF's consider-state model: with P_k = L_k L_k^T (L_k the Cholesky factor
+        of the shared ECEF covariance, rotated to the tangent frame), the normalised error
+        L_k^-1 e_k is first-order Gauss-Markov with phi = exp(-dt / tau)
+        (:func:`.model.wingman_error_factor`), starting from a prior N(p_w, P_w) at the start
+        of each chain. The marginal of e_k is then exactly
+        the wingman's P_k at every keyframe, also while its filter converges; a chain
+        e_k = phi e_{k-1} + w with var(w) = (1 - phi^2) P_k instead keeps a share phi^2 of the
+        earlier, larger covariances, and the graph then believes the wingmen's start-up errors
+        persist for tau (measured, thesis_1sat without NLOS, 600 s, seed 1: host 0.432 m with
+        tau 60 s and 2.39 m with tau 300 s, against 0.32 m for the EKF at either).
+        Repeated keyframes cannot count the same slowly varying wingman error as fresh
+        information.
         """
         lk = K.point_key(w_uav, k)
-        cov_t = self.frame.R_et.T @ cov_e @ self.frame.R_et + np.eye(3) * 1e-8
+        cov_e = np.asarray(cov_e, dtype=float) + np.eye(3) * 1e-8
+        # A square root of the tangent-frame covariance from the ECEF Cholesky factor, so the
+        # chain is the EKF's (a Cholesky factor is not rotation-equivariant).
+        L_t = self.frame.R_et.T @ np.linalg.cholesky(0.5 * (cov_e + cov_e.T))
+        L_inv = np.linalg.inv(L_t)
         tau = self.cfg.wingman_error_tau_s
         prev = self.last_point.get(w_uav)
         if tau > 0 and prev is not None and prev[0] == k - 1:
             phi = float(np.exp(-self.kf_dt / tau))
-            lk1, p_prev = K.point_key(w_uav, k - 1), prev[1]
-            L = np.linalg.cholesky(np.linalg.inv((1.0 - phi**2) * cov_t))
-            lin = gtsam.Values()
-            lin.insert(lk1, np.zeros(3))
-            lin.insert(lk, np.zeros(3))
-            # Whitened by hand (unit noise): L^T (l_k - phi l_{k-1} - (p_k - phi p_{k-1})).
-            A1, A2 = -phi * L.T, L.T
-            b = L.T @ (p_w_t - phi * p_prev)
-            jf = gtsam.JacobianFactor(lk1, A1, lk, A2, b,
-                                      gtsam.noiseModel.Unit.Create(3))
-            add(gtsam.LinearContainerFactor(jf, lin), "wingman")
+            add(model.wingman_error_factor(K.point_key(w_uav, k - 1), lk, prev[1], p_w_t,
+                                           prev[2], L_inv, phi), "wingman")
         else:
-            add(gtsam.PriorFactorPoint3(lk, p_w_t, gtsam.noiseModel.Gaussian.Covariance(cov_t)),
+            add(gtsam.PriorFactorPoint3(lk, p_w_t,
+                                        gtsam.noiseModel.Gaussian.Covariance(L_t @ L_t.T)),
                 "wingman")
         vals.insert(lk, p_w_t)
-        self.last_point[w_uav] = (k, p_w_t)
+        self.last_point[w_uav] = (k, p_w_t, L_inv)
         return lk
 
     def _pose_prior_noise(self, st):
