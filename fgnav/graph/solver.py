@@ -29,7 +29,9 @@ Cooperation:
 UWB epochs between keyframes (rule): every UWB sample j in (t_{k-1}, t_k] becomes its own range
 factor at keyframe k, its range moved to t_k by the predicted change of the distance,
 ``r_j + (d_hat(t_k) - d_hat(t_j))``, with ``d_hat`` from the IMU prediction of the host (and of
-the wingman in the swarm graph, or its shared solution in the host graph). With a robust kernel
+the wingman in the swarm graph, or its shared solution in the host graph: along the arc it
+followed before its own update at t_k, ``_Builder._wing_arc_end``; the sample at t_k is not
+moved). With a robust kernel
 (and for GNC, which weighs each factor) each such sample is its own range factor, so the kernel
 acts on every UWB sample. With Gaussian ranges (raw, cleaned, flagged, oracle) the samples of one
 link at one keyframe share one measurement function, and their inverse-variance mean is added as
@@ -269,6 +271,9 @@ class _Builder:
         self.n_reanchors = 0
         self.period_kf = max(1, int(round(cfg.window_s / self.kf_dt)))
         self.lag_kf = max(1, int(round(cfg.fixed_lag_s / self.kf_dt)))
+        # Longest gap (keyframes) a wingman's error chain bridges: its last point must still be
+        # a variable of the fixed-lag smoother / the sliding window's boundary.
+        self.max_gap_kf = max(1, self.lag_kf - 1)
 
     # -- solver --------------------------------------------------------------------------------
     def _params(self, factorization=None):
@@ -325,8 +330,8 @@ class _Builder:
     def _boundary_keys(self, a: int) -> list[int]:
         """The variables that factors after keyframe ``a`` share with those up to ``a``: every
         UAV's pose, velocity, IMU bias and clock keys at ``a`` (with the second-difference
-        clock model the clock bias at ``a - 1`` too) and the wingman points of ``a`` (their
-        Gauss-Markov chains may continue)."""
+        clock model the clock bias at ``a - 1`` too) and each wingman's newest point if its
+        error chain may continue after ``a`` (:meth:`_wingman_point`)."""
         keys = []
         for u in self.uavs:
             keys += [K.pose_key(u, a), K.vel_key(u, a), K.bias_key(u, a), K.clock_key(u, a)]
@@ -334,7 +339,8 @@ class _Builder:
                 keys.append(K.clock_back_key(u, a))
             elif a >= 1:
                 keys.append(K.clock_key(u, a - 1))
-        keys += [K.point_key(w, a) for w, (kk, *_) in self.last_point.items() if kk == a]
+        keys += [K.point_key(w, a_w) for w, (a_w, *_) in self.last_point.items()
+                 if a - self.max_gap_kf <= a_w <= a]
         return keys
 
     def _slide(self, k: int) -> bool:
@@ -407,7 +413,7 @@ class _Builder:
         for kk in range(a + 1):
             self.factors_by_kf[kk] = None
         drop = [key for key in self.values.keys()
-                if gtsam.LabeledSymbol(key).index() < a - 1]
+                if gtsam.LabeledSymbol(key).index() < a - 1 - self.max_gap_kf]
         for key in drop:
             self.values.erase(key)
         return True
@@ -775,7 +781,12 @@ class _Builder:
         of the shared ECEF covariance, rotated to the tangent frame), the normalised error
         L_k^-1 e_k is first-order Gauss-Markov with phi = exp(-dt / tau)
         (:func:`.model.wingman_error_factor`), starting from a prior N(p_w, P_w) at the start
-        of each chain. The marginal of e_k is then exactly
+        of each chain. Keyframes without a usable range of that wingman (NLOS dropped) add no
+        point: the next point links to the last one with phi^n over the n keyframes between
+        (the same Gauss-Markov model, intermediate points marginalised), for gaps up to
+        ``max_gap_kf`` (fixed_lag_s - one keyframe); a longer gap restarts the chain. (A
+        restart at every gap would take the wingman's still-correlated error for fresh
+        information after every NLOS event.) The marginal of e_k is then exactly
         the wingman's P_k at every keyframe, also while its filter converges; a chain
         e_k = phi e_{k-1} + w with var(w) = (1 - phi^2) P_k instead keeps a share phi^2 of the
         earlier, larger covariances, and the graph then believes the wingmen's start-up errors
@@ -792,9 +803,10 @@ class _Builder:
         L_inv = np.linalg.inv(L_t)
         tau = self.cfg.wingman_error_tau_s
         prev = self.last_point.get(w_uav)
-        if tau > 0 and prev is not None and prev[0] == k - 1:
-            phi = float(np.exp(-self.kf_dt / tau))
-            add(model.wingman_error_factor(K.point_key(w_uav, k - 1), lk, prev[1], p_w_t,
+        gap = k - prev[0] if prev is not None else 0
+        if tau > 0 and 1 <= gap <= self.max_gap_kf:
+            phi = float(np.exp(-gap * self.kf_dt / tau))
+            add(model.wingman_error_factor(K.point_key(w_uav, prev[0]), lk, prev[1], p_w_t,
                                            prev[2], L_inv, phi), "wingman")
         else:
             add(gtsam.PriorFactorPoint3(lk, p_w_t,
@@ -852,8 +864,7 @@ class _Builder:
             r = self.ranges[i, uwb_here]
             ok = np.isfinite(r)
             if not ok.any():
-                self.last_point.pop(w_uav, None)  # the error chain restarts at the next use
-                continue
+                continue  # the error chain bridges the gap (_wingman_point)
             if self.mode == "host":
                 sol = self.wingmen[i]
                 wt = self.wing_t[i]
@@ -862,24 +873,28 @@ class _Builder:
                     continue  # no shared wingman solution at this keyframe
                 p_w_k = wt[m_k]
                 other_key = self._wingman_point(w_uav, k, p_w_k, sol.cov_ecef[m_k], add, vals)
+                p_w_fold = self._wing_arc_end(wt, m_k, k)
 
                 def wing_pos(m, wt=wt):
                     return wt[m]
             else:
                 other_key = K.pose_key(w_uav, k)
                 p_w_k = pred[w_uav].position()
+                p_w_fold = p_w_k
 
                 def wing_pos(m, w_uav=w_uav):
                     return track[w_uav][int(self.uwb_idx[m])]
             p_h_k = pred[0].position()
-            d_k = float(np.linalg.norm(p_h_k - p_w_k))
+            d_fold = float(np.linalg.norm(p_h_k - p_w_fold))
             r_c, var = [], []
             for jj in np.flatnonzero(ok):
                 m = int(uwb_here[jj])
                 im = int(self.uwb_idx[m])
-                p_h = track[0].get(im, p_h_k)
-                d_j = float(np.linalg.norm(p_h - wing_pos(m)))
-                r_c.append(float(r[jj]) + (d_k - d_j))
+                if im == ik:
+                    r_c.append(float(r[jj]))
+                else:
+                    d_j = float(np.linalg.norm(track[0].get(im, p_h_k) - wing_pos(m)))
+                    r_c.append(float(r[jj]) + (d_fold - d_j))
                 var.append(max(self.sigma_uwb**2 + (0.0 if self.extra_var is None
                                                     else float(self.extra_var[i, m])),
                                RANGE_VAR_FLOOR_M2))
@@ -896,6 +911,37 @@ class _Builder:
                     add(gtsam.RangeFactor3D(K.pose_key(0, k), other_key, r_j, noise), "uwb")
                 else:
                     add(gtsam.RangeFactorPose3(K.pose_key(0, k), other_key, r_j, noise), "uwb")
+
+
+    def _wing_arc_end(self, wt, m_k: int, k: int):
+        """Where the wingman's shared solution (tangent positions ``wt`` at the UWB epochs) was
+        heading at keyframe ``k`` before its own update there: the quadratic (or lower)
+        extrapolation to t_k of its last samples in [t_{k-1}, t_k).
+
+        Between its GNSS updates a wingman's solution is its INS propagation, so the samples
+        in (t_{k-1}, t_k) carry the error it had after its update at t_{k-1}, and the sample at
+        t_k the error after the update at t_k. Moving a range measured at t_j to t_k by the
+        change of the predicted distance along that arc leaves it with the error of the
+        wingman's true motion only; moving it with the shared position at t_k would add the
+        wingman's update jump e_k - e_{k-1} (~7 cm, more than the averaged UWB noise of a
+        keyframe) to every sample, common to all of them.
+        """
+        if k == 0:
+            return wt[m_k]
+        t0 = self.kf_idx[k - 1]
+        arc = [m for m in (m_k - 1, m_k - 2, m_k - 3) if m >= 0 and self.uwb_idx[m] >= t0]
+        if not arc:
+            return wt[m_k]
+        t = self.uwb_idx[arc].astype(float)
+        tk = float(self.uwb_idx[m_k])
+        out = np.zeros(3)
+        for a, m in enumerate(arc):  # Lagrange extrapolation to t_k
+            wgt = 1.0
+            for b, _ in enumerate(arc):
+                if b != a:
+                    wgt *= (tk - t[b]) / (t[a] - t[b])
+            out += wgt * wt[m]
+        return out
 
 
 class _Diverged(Exception):
