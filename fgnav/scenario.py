@@ -332,7 +332,8 @@ class GraphSection:
     kernel_width: float = _f(0.0, "robust kernel width in sigmas (0: the kernel's default)",
                              lo=0.0)
     fixed_lag_s: float = _f(10.0, "fixed-lag smoother lag [s]; history kept by the sliding "
-                            "window at a re-anchoring", lo=0.0, lo_open=True)
+                            "window at a re-anchoring; both bridge wingman-range gaps shorter"
+                            " than it", lo=0.0, lo_open=True)
     window_s: float = _f(30.0, "sliding-window iSAM2: period of its anchors [s]", lo=0.0,
                          lo_open=True)
     factorization: str = _f("CHOLESKY", "iSAM2 factorization", choices=("CHOLESKY", "QR"))

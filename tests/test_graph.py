@@ -196,6 +196,74 @@ def test_wingman_error_chain_keeps_the_shared_covariance():
     assert C_norm == pytest.approx(phi * np.eye(3), abs=1e-6)
 
 
+def test_wingman_points_follow_the_shared_ecef_covariance_across_gaps(noise_free_ds):
+    """Through the builder: points in the tangent frame get the shared ECEF covariance rotated,
+    a gap of n keyframes is bridged with phi^n (in the ECEF-Cholesky normalisation), and a
+    NaN or non-positive-definite shared covariance adds no point."""
+    ds = noise_free_ds
+    b = solver_mod._Builder(ds, GraphConfig(), "host", [0], None, None, None)
+    R = b.frame.R_et
+    rng = np.random.default_rng(8)
+    graph, vals, covs, means = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, {}
+    for k in (0, 1, 2, 5):
+        Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+        covs[k] = Q @ np.diag(np.array([9.0, 4.0, 16.0]) * np.exp(-k) + 0.2) @ Q.T
+        means[k] = rng.standard_normal(3) * 50.0
+        key = b._wingman_point(1, k, means[k], covs[k], lambda f, kind: graph.add(f), vals)
+        assert key == K.point_key(1, k)
+    assert graph.size() == 4 and len(b.chain_start_prior) == 0  # one prior, three chain links
+    marg = gtsam.Marginals(graph, vals)
+    for k, C in covs.items():
+        C_t = R.T @ (C + np.eye(3) * 1e-8) @ R
+        assert marg.marginalCovariance(K.point_key(1, k)) == pytest.approx(C_t, rel=1e-6)
+    J = marg.jointMarginalCovariance([K.point_key(1, 2), K.point_key(1, 5)]).fullMatrix()
+    Li = [np.linalg.inv(R.T @ np.linalg.cholesky(covs[k] + np.eye(3) * 1e-8)) for k in (2, 5)]
+    phi3 = np.exp(-3 * b.kf_dt / GraphConfig().wingman_error_tau_s)
+    assert Li[1] @ J[3:, :3] @ Li[0].T == pytest.approx(phi3 * np.eye(3), abs=1e-6)
+    bad = np.diag([1.0, -1.0, 1.0])
+    for cov in (bad, np.full((3, 3), np.nan)):
+        assert b._wingman_point(1, 6, means[5], cov, lambda f, kind: graph.add(f), vals) is None
+    assert b.n_wingman_invalid == 2 and graph.size() == 4
+
+
+@pytest.mark.parametrize("solver", ["isam2", "fixedlag", "sliding"])
+def test_failure_rebuild_keeps_the_wingman_chains_anchored(solver, monkeypatch):
+    """A forced failure at 30 s, with NLOS-like gaps in two links shortly before: the rebuild
+    (QR, fixed-lag: the lag window only) gives nearly the same host position as the run
+    without failure. Before the fixed-lag rebuild restarted chains cut by its window, their
+    points floated (1.6 m at the rebuild, 6.7 m later, measured)."""
+    ds = simulate(load_scenario("quick", ["uwb.nlos_links=0"], duration_s=60.0, seed=3))
+    ctx = RunContext(ds)
+    r = ds.uwb_range.copy()
+    r[0, (ds.t_uwb > 22) & (ds.t_uwb <= 25)] = np.nan
+    r[1, (ds.t_uwb > 27) & (ds.t_uwb <= 29)] = np.nan
+    cfg = GraphConfig(solver=solver, fixed_lag_s=5.0, window_s=10.0)
+    ref = run_graph(ds, cfg, "host", wingmen=ctx.wingmen, ranges=r).causal[0]
+    update = solver_mod._Builder._update
+    state = {"armed": True}
+
+    def failing_update(self, graph, values, stamps):
+        if (state["armed"] and values.exists(K.pose_key(0, 30))
+                and not self.values.exists(K.pose_key(0, 31))):
+            state["armed"] = False
+            raise RuntimeError("Indeterminant linear system detected near variable 7")
+        return update(self, graph, values, stamps)
+
+    monkeypatch.setattr(solver_mod._Builder, "_update", failing_update)
+    out = run_graph(ds, cfg, "host", wingmen=ctx.wingmen, ranges=r)
+    assert [f["kind"] for f in out.info["failures"]] == ["indeterminant"]
+    d = np.linalg.norm(out.causal[0].ecef - ref.ecef, axis=-1)[ref.t >= 30.0]
+    assert d[0] < 0.3 and d.max() < 1.5, (d[0], d.max())
+
+
+@pytest.mark.parametrize("hz", [0.5, 4.0])
+def test_keyframe_rate_must_fit_gnss_and_uwb(hz, quick_ds):
+    ctx = RunContext(quick_ds)
+    with pytest.raises(ValueError, match="keyframe_hz"):
+        run_graph(quick_ds, GraphConfig(keyframe_hz=hz), "host", wingmen=ctx.wingmen,
+                  ranges=quick_ds.uwb_range)
+
+
 def test_gauss_markov_bias_transition_is_stationary():
     """Accelerometer bias: exact first-order Gauss-Markov (variance stays sigma^2); gyro: random
     walk with the Markov part's PSD (variance grows by 2 sigma^2 dt / tau per step)."""
@@ -221,6 +289,13 @@ def test_gauss_markov_bias_transition_is_stationary():
     q_g = 2.0 * imu.gyro_markov_sd_rad_s**2 / imu.gyro_markov_tau_s
     assert var[3:] == pytest.approx(s0[3:] ** 2 + (n - 1) * q_g * dt, rel=1e-6)
     assert np.abs(est.atConstantBias(keys[-1]).vector()).max() < 1e-12
+    # the factor's cost is that of b_k - phi b_{k-1} (sign and [acc, gyro] order)
+    b1, b2 = np.r_[0.02, -0.01, 0.03, 1e-5, -2e-5, 3e-5], np.r_[0.01, 0.0, -0.02, 2e-5, 0.0, 1e-5]
+    at = gtsam.Values()
+    at.insert(keys[0], gtsam.imuBias.ConstantBias(b1[:3], b1[3:]))
+    at.insert(keys[1], gtsam.imuBias.ConstantBias(b2[:3], b2[3:]))
+    f = model.bias_transition_factor(keys[0], keys[1], phi, sd, vals)
+    assert f.error(at) == pytest.approx(0.5 * np.sum(((b2 - phi * b1) / sd) ** 2), rel=1e-9)
 
 
 @pytest.mark.parametrize("bias_model", ["random-walk", "gauss-markov"])

@@ -157,10 +157,11 @@ def bias_transition_factor(key_prev, key, phi, sd, lin: gtsam.Values):
 def wingman_error_factor(key_prev, key, p_prev, p, L_inv_prev, L_inv, phi: float):
     """Linear factor of a wingman's solution error chain (host-centric graph).
 
-    The points l_{k-1} (``key_prev``), l_k (``key``) carry the wingman's shared positions
+    The points l_{k-n} (``key_prev``), l_k (``key``) carry the wingman's shared positions
     ``p_prev``, ``p`` (3,) with covariance square roots P = L L^T (``L_inv_prev``, ``L_inv``:
-    L^-1); the normalised errors z = L^-1 (l - p) follow z_k = phi z_{k-1} + w,
-    w ~ N(0, (1 - phi^2) I), so the error's marginal is the shared P at every point (the EKF's
+    L^-1); the normalised errors z = L^-1 (l - p) follow z_k = phi z_{k-n} + w,
+    w ~ N(0, (1 - phi^2) I), phi = exp(-n dt / tau) over the n keyframes between the points,
+    so the error's marginal is the shared P at every point (the EKF's
     consider-state transition, :func:`fgnav.ekf.kernels.consider_transition`). Whitened
     residual ``(L_k^-1 (l_k - p_k) - phi L_{k-1}^-1 (l_{k-1} - p_{k-1})) / sqrt(1 - phi^2)``;
     a ``LinearContainerFactor`` at 0 (exact: the factor is linear).

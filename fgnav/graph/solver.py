@@ -20,10 +20,12 @@ Graph per UAV u (keyframes k at ``GraphConfig.keyframe_hz``, GNSS epochs on keyf
 Cooperation:
 
 * ``host`` (thesis-equivalent): at each keyframe, for each wingman with a usable range, a
-  ``Point3`` l(i,k) with a ``PriorFactorPoint3`` from the wingman's own causal solution (mean,
-  covariance) and ``RangeFactor3D`` x(0,k) -> l(i,k). Marginalising the point adds
-  e^T P_i e to the range variance: thesis sec. 4.3 without hand-written inflation. Consecutive
-  points of a wingman are linked by its error chain (``_Builder._wingman_point``);
+  ``Point3`` l(i,k) at the wingman's own causal solution and ``RangeFactor3D`` x(0,k) ->
+  l(i,k). The points of a wingman form its solution-error chain (``_Builder._wingman_point``):
+  a ``PriorFactorPoint3`` (the shared mean and covariance) where a chain starts, a linear
+  Gauss-Markov link to the previous point after it, so each point's marginal is the shared
+  covariance and marginalising it adds e^T P_i e to the range variance: thesis sec. 4.3
+  without hand-written inflation;
 * ``swarm``: every UAV in one graph, ``RangeFactorPose3`` x(0,k) -> x(i,k).
 
 UWB epochs between keyframes (rule): every UWB sample j in (t_{k-1}, t_k] becomes its own range
@@ -221,9 +223,15 @@ class _Builder:
         self.kf_dt = float(round(step)) * ds.dt_imu
         gnss_at = {int(i): e for e, i in enumerate(ds.gnss_imu_index)}
         self.kf_gnss = [gnss_at.get(int(i)) for i in self.kf_idx]
-        if any(g is None for g in self.kf_gnss[:: max(1, int(round(cfg.keyframe_hz
-                                                                 / self.s.gnss.rate_hz)))]):
-            raise ValueError("keyframe_hz must be a multiple of the GNSS rate")
+        n_gnss = cfg.keyframe_hz / self.s.gnss.rate_hz
+        if (n_gnss < 1.0 - 1e-9 or abs(n_gnss - round(n_gnss)) > 1e-9
+                or any(g is None for g in self.kf_gnss[:: int(round(n_gnss))])):
+            raise ValueError(f"keyframe_hz ({cfg.keyframe_hz:g} Hz) must be a multiple of the"
+                             f" GNSS rate ({self.s.gnss.rate_hz:g} Hz)")
+        n_uwb = self.s.uwb.rate_hz / cfg.keyframe_hz
+        if ranges is not None and (n_uwb < 1.0 - 1e-9 or abs(n_uwb - round(n_uwb)) > 1e-9):
+            raise ValueError(f"keyframe_hz ({cfg.keyframe_hz:g} Hz) must divide the UWB rate"
+                             f" ({self.s.uwb.rate_hz:g} Hz): every keyframe needs a UWB epoch")
         # UWB epochs assigned to keyframes: (t_{k-1}, t_k].
         self.uwb_idx = ds.uwb_imu_index
         self.kf_uwb = np.searchsorted(self.kf_idx, self.uwb_idx, side="left")
@@ -273,7 +281,11 @@ class _Builder:
         self.lag_kf = max(1, int(round(cfg.fixed_lag_s / self.kf_dt)))
         # Longest gap (keyframes) a wingman's error chain bridges: its last point must still be
         # a variable of the fixed-lag smoother / the sliding window's boundary.
-        self.max_gap_kf = max(1, self.lag_kf - 1)
+        # Full-history solvers keep every point, so their chains bridge any gap.
+        self.max_gap_kf = (max(1, self.lag_kf - 1) if cfg.solver in ("fixedlag", "sliding")
+                           else np.iinfo(np.int64).max)
+        self.chain_start_prior = {}  # chained point key -> the prior it would start a chain with
+        self.n_wingman_invalid = 0  # shared wingman solutions with NaN or non-PD covariance
 
     # -- solver --------------------------------------------------------------------------------
     def _params(self, factorization=None):
@@ -322,6 +334,7 @@ class _Builder:
             if self.values.exists(key):
                 self.values.erase(key)
             self.timestamps.pop(key, None)
+            self.chain_start_prior.pop(key, None)
 
     def _estimate(self, getter: str, key):
         return getattr(self.solver, getter)(key)
@@ -459,13 +472,18 @@ class _Builder:
             first = self.anchor[0] + 1
             for f in self.anchor[1]:
                 graph.add(f)
-        for kk, fl in enumerate(self.factors_by_kf):
-            t_kk = self.ds.t_imu[self.kf_idx[kk]]
-            if fl is None or kk < first or t_kk < t_min - self.kf_dt:
-                continue
-            for f, kind in fl:
+        window = [kk for kk, fl in enumerate(self.factors_by_kf)
+                  if fl is not None and kk >= first
+                  and self.ds.t_imu[self.kf_idx[kk]] >= t_min - self.kf_dt]
+        for kk in window:
+            for f, kind in self.factors_by_kf[kk]:
                 if drop_measurements and kk == k and kind in ("gnss", "uwb"):
                     continue
+                if (kind == "wingman chain" and self.cfg.solver == "fixedlag"
+                        and gtsam.LabeledSymbol(f.keys()[0]).index() < window[0]):
+                    # the fixed-lag window starts after this chain's previous point: the
+                    # chain starts here again, with the prior its point would have had
+                    f = self.chain_start_prior[f.keys()[1]]
                 graph.add(f)
         keys = graph.keyVector()
         vals = _subset_values(self.values, keys)
@@ -520,6 +538,7 @@ class _Builder:
             "keyframes": int(nk),
             "factors": int(self.n_factors),
             "uwb_samples": int(self.n_uwb_samples),
+            "wingman_solutions_invalid": int(self.n_wingman_invalid),
             "runtime_s": runtime,
             "update_ms_mean": 1e3 * float(np.mean(self.t_update)),
             "update_ms_p95": 1e3 * float(np.percentile(self.t_update, 95)),
@@ -784,7 +803,9 @@ class _Builder:
         of each chain. Keyframes without a usable range of that wingman (NLOS dropped) add no
         point: the next point links to the last one with phi^n over the n keyframes between
         (the same Gauss-Markov model, intermediate points marginalised), for gaps up to
-        ``max_gap_kf`` (fixed_lag_s - one keyframe); a longer gap restarts the chain. (A
+        ``max_gap_kf`` keyframes (fixed-lag and sliding: fixed_lag_s less one keyframe, at
+        least one, so the last point is still a variable; isam2 and batch: any gap); a longer
+        gap restarts the chain. (A
         restart at every gap would take the wingman's still-correlated error for fresh
         information after every NLOS event.) The marginal of e_k is then exactly
         the wingman's P_k at every keyframe, also while its filter converges; a chain
@@ -797,21 +818,30 @@ class _Builder:
         """
         lk = K.point_key(w_uav, k)
         cov_e = np.asarray(cov_e, dtype=float) + np.eye(3) * 1e-8
-        # A square root of the tangent-frame covariance from the ECEF Cholesky factor, so the
-        # chain is the EKF's (a Cholesky factor is not rotation-equivariant).
-        L_t = self.frame.R_et.T @ np.linalg.cholesky(0.5 * (cov_e + cov_e.T))
+        if not (np.all(np.isfinite(p_w_t)) and np.all(np.isfinite(cov_e))):
+            self.n_wingman_invalid += 1
+            return None
+        try:
+            # A square root of the tangent-frame covariance from the ECEF Cholesky factor, so
+            # the chain is the EKF's (a Cholesky factor is not rotation-equivariant).
+            L_t = self.frame.R_et.T @ np.linalg.cholesky(0.5 * (cov_e + cov_e.T))
+        except np.linalg.LinAlgError:  # not positive definite
+            self.n_wingman_invalid += 1
+            return None
         L_inv = np.linalg.inv(L_t)
+        prior = gtsam.PriorFactorPoint3(lk, p_w_t,
+                                        gtsam.noiseModel.Gaussian.Covariance(L_t @ L_t.T))
         tau = self.cfg.wingman_error_tau_s
         prev = self.last_point.get(w_uav)
         gap = k - prev[0] if prev is not None else 0
         if tau > 0 and 1 <= gap <= self.max_gap_kf:
             phi = float(np.exp(-gap * self.kf_dt / tau))
             add(model.wingman_error_factor(K.point_key(w_uav, prev[0]), lk, prev[1], p_w_t,
-                                           prev[2], L_inv, phi), "wingman")
+                                           prev[2], L_inv, phi), "wingman chain")
+            if self.cfg.solver == "fixedlag":  # in case a rebuild's window cuts the chain
+                self.chain_start_prior[lk] = prior
         else:
-            add(gtsam.PriorFactorPoint3(lk, p_w_t,
-                                        gtsam.noiseModel.Gaussian.Covariance(L_t @ L_t.T)),
-                "wingman")
+            add(prior, "wingman")
         vals.insert(lk, p_w_t)
         self.last_point[w_uav] = (k, p_w_t, L_inv)
         return lk
@@ -873,6 +903,8 @@ class _Builder:
                     continue  # no shared wingman solution at this keyframe
                 p_w_k = wt[m_k]
                 other_key = self._wingman_point(w_uav, k, p_w_k, sol.cov_ecef[m_k], add, vals)
+                if other_key is None:
+                    continue  # no usable shared solution (counted in info)
                 p_w_fold = self._wing_arc_end(wt, m_k, k)
 
                 def wing_pos(m, wt=wt):
