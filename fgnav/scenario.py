@@ -338,6 +338,9 @@ class GraphSection:
                          lo_open=True)
     factorization: str = _f("CHOLESKY", "iSAM2 factorization", choices=("CHOLESKY", "QR"))
     relinearize_skip: int = _f(10, "iSAM2 relinearizeSkip", lo=1)
+    relinearize_threshold: float = _f(
+        1.0, "iSAM2 relinearizeThreshold (0: per-variable-type thresholds); 0.1 is more exact"
+        " and ~2x slower", lo=0.0)
     clock_model: str = _f("drift", "receiver clock model of the graphs: exact two-state"
                           " ('drift') or the former implicit-drift one", choices=(
                               "drift", "second-difference"))

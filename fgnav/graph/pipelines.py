@@ -44,6 +44,7 @@ def graph_config(ctx: RunContext, solver: str, nlos: str) -> GraphConfig:
         window_s=g.window_s,
         factorization=g.factorization,
         relinearize_skip=g.relinearize_skip,
+        relinearize_threshold=g.relinearize_threshold,
         kernel=nlos if nlos in ROBUST else None,
         kernel_width=g.kernel_width,
         clock_model=g.clock_model,

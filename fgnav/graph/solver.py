@@ -92,7 +92,10 @@ class GraphConfig:
     relinearize_skip, relinearize_threshold, wildfire : iSAM2 settings.
         Threshold 1.0 (0 selects a per-type map, :func:`_threshold_map`) and wildfire 0.01:
         measured on 900 s of thesis_8sats, the update time stays ~2 ms instead of growing to
-        6-11 ms with 0.1 / 0.001, at equal RMSE (0.254 m causal, 0.23 m smoothed).
+        6-11 ms with 0.1 / 0.001, at equal RMSE (0.254 m causal, 0.23 m smoothed). Over an hour
+        with a 1-satellite host the stale linearisation shows: thesis_1sat seed 2,
+        isam2:irwgh causal 0.6851 m with 1.0 against 0.6815 m with 0.1 (the EKF: 0.6830 m),
+        at 14.2 instead of 5.9 ms per update (scenario key ``graph.relinearize_threshold``).
     integration_cov : float
         Preintegration's integration covariance [m^2/s]: 1e-6 regularises long IMU chains
         (below 1e-7 Cholesky reported indeterminant systems on GNSS-only chains, measured).
