@@ -808,10 +808,10 @@ class _Builder:
         (the same Gauss-Markov model, intermediate points marginalised), for gaps up to
         ``max_gap_kf`` keyframes (fixed-lag and sliding: fixed_lag_s less one keyframe, at
         least one, so the last point is still a variable; isam2 and batch: any gap); a longer
-        gap restarts the chain. (A
-        restart at every gap would take the wingman's still-correlated error for fresh
-        information after every NLOS event.) The marginal of e_k is then exactly
-        the wingman's P_k at every keyframe, also while its filter converges; a chain
+        gap restarts the chain. (A restart at every gap would take the wingman's
+        still-correlated error for fresh information after every NLOS event.) The marginal of
+        e_k is then exactly the wingman's P_k at every keyframe, also while its filter
+        converges; a chain
         e_k = phi e_{k-1} + w with var(w) = (1 - phi^2) P_k instead keeps a share phi^2 of the
         earlier, larger covariances, and the graph then believes the wingmen's start-up errors
         persist for tau (measured, thesis_1sat without NLOS, 600 s, seed 1: host 0.432 m with
