@@ -228,7 +228,9 @@ def test_wingman_points_follow_the_shared_ecef_covariance_across_gaps(noise_free
 
 @pytest.mark.parametrize("solver", ["isam2", "fixedlag", "sliding"])
 def test_failure_rebuild_keeps_the_wingman_chains_anchored(solver, monkeypatch):
-    """A forced failure at 30 s, with NLOS-like gaps in two links shortly before: the rebuild
+    """A forced failure at 30 s, with NLOS-like gaps in two links around it (one spans the
+    sliding window's anchor at 30 s, so a chain continues from a point older than the anchor's
+    keyframe through the re-anchoring at 35 s): the rebuild
     (QR, fixed-lag: the lag window only) gives nearly the same host position as the run
     without failure. Before the fixed-lag rebuild restarted chains cut by its window, their
     points floated (1.6 m at the rebuild, 6.7 m later, measured)."""
@@ -236,7 +238,7 @@ def test_failure_rebuild_keeps_the_wingman_chains_anchored(solver, monkeypatch):
     ctx = RunContext(ds)
     r = ds.uwb_range.copy()
     r[0, (ds.t_uwb > 22) & (ds.t_uwb <= 25)] = np.nan
-    r[1, (ds.t_uwb > 27) & (ds.t_uwb <= 29)] = np.nan
+    r[1, (ds.t_uwb > 27) & (ds.t_uwb <= 32)] = np.nan  # spans the sliding anchor at 30 s
     cfg = GraphConfig(solver=solver, fixed_lag_s=5.0, window_s=10.0)
     ref = run_graph(ds, cfg, "host", wingmen=ctx.wingmen, ranges=r).causal[0]
     update = solver_mod._Builder._update
