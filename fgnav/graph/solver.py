@@ -42,7 +42,8 @@ processing has already seen every sample).
 
 Failures: an ``IndeterminantLinearSystemException`` (a ``RuntimeError`` in Python) or a
 diverging update (position jump > ``max_jump_m`` from the IMU prediction) is recorded with its
-time and keys, and iSAM2 is rebuilt from the full graph with QR factorisation; if that fails
+time and keys, and iSAM2 is rebuilt from the full graph with QR factorisation (relinearised at
+its own solution; fixed-lag: the lag window, wingman chains it cuts restarted); if that fails
 too the keyframe's GNSS and UWB factors are dropped and the rebuild retried; a third failure
 raises :class:`GraphFailure` (the pipeline layer records it). ``Solution.info["failures"]``
 lists every event.
@@ -493,6 +494,11 @@ class _Builder:
         if self.cfg.solver == "fixedlag":
             stamps = {key: self.timestamps[key] for key in keys if key in self.timestamps}
         self._update(graph, vals, stamps)
+        if self.cfg.solver != "fixedlag":
+            # The rebuild is linearised at the initial guesses: relinearise at its solution.
+            for _ in range(2):
+                self.solver.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None,
+                                   None, None, True)
 
     # -- construction ----------------------------------------------------------------------
     def run(self) -> GraphRun:
