@@ -964,8 +964,8 @@ class _Builder:
         t_k the error after the update at t_k. Moving a range measured at t_j to t_k by the
         change of the predicted distance along that arc leaves it with the error of the
         wingman's true motion only; moving it with the shared position at t_k would add the
-        wingman's update jump e_k - e_{k-1} (~7 cm, more than the averaged UWB noise of a
-        keyframe) to every sample, common to all of them.
+        wingman's update jump e_k - e_{k-1} (~7 cm estimated, more than the averaged UWB noise
+        of a keyframe) to every sample, common to all of them.
         """
         if k == 0:
             return wt[m_k]
