@@ -92,37 +92,30 @@ class TangentFrame:
                               quat_wxyz_to_dcm(ds.init_quat_nb[uav]))
 
 
-def imu_params(s: Scenario, n_gravity, omega_t, integration_cov: float):
-    """``PreintegrationCombinedParams`` from the scenario's IMU specification.
+def imu_params(s: Scenario, n_gravity, omega_t, integration_cov: float, combined=True):
+    """Preintegration parameters from the scenario's IMU specification.
 
-    White noises are the continuous PSDs of the simulator (ARW^2, VRW^2). gtsam's biases are
-    random walks; the first-order Gauss-Markov biases of the IMU model are given the random-walk
-    PSD ``2 sigma^2 / tau`` of the same driving noise (the Markov decay over one keyframe
-    interval, dt/tau <= 1/1800, is negligible), and the constant gyro drift rides in the prior.
-    ``integration_cov`` regularises the position integration (see GraphConfig).
+    White noises are the continuous PSDs of the simulator (ARW^2, VRW^2); ``integration_cov``
+    regularises the position integration (see GraphConfig). ``combined`` (for
+    ``CombinedImuFactor``, ``PreintegrationCombinedParams``): gtsam's biases are random walks;
+    the first-order Gauss-Markov biases of the IMU model are given the random-walk PSD
+    ``2 sigma^2 / tau`` of the same driving noise (the Markov decay over one keyframe interval,
+    dt/tau <= 1/1800, is negligible), and the constant gyro drift rides in the prior. Otherwise
+    ``PreintegrationParams`` for ``ImuFactor``, the biases carried by :func:`bias_transition`
+    factors (``GraphConfig.imu_bias_model = "gauss-markov"``).
     """
     imu = s.imu
-    p = gtsam.PreintegrationCombinedParams(np.asarray(n_gravity, dtype=float))
-    p.setGyroscopeCovariance(np.eye(3) * max(imu.gyro_arw_rpsd, 1e-12) ** 2)
-    p.setAccelerometerCovariance(np.eye(3) * max(imu.accel_vrw_rpsd, 1e-12) ** 2)
-    p.setIntegrationCovariance(np.eye(3) * integration_cov)
-    q_ba = 2.0 * imu.accel_markov_sd_m_s2**2 / imu.accel_markov_tau_s
-    q_bg = 2.0 * imu.gyro_markov_sd_rad_s**2 / imu.gyro_markov_tau_s
-    p.setBiasAccCovariance(np.eye(3) * max(q_ba, 1e-16))
-    p.setBiasOmegaCovariance(np.eye(3) * max(q_bg, 1e-24))
-    p.setOmegaCoriolis(np.asarray(omega_t, dtype=float))
-    return p
-
-
-def imu_params_gm(s: Scenario, n_gravity, omega_t, integration_cov: float):
-    """``PreintegrationParams`` (white noises only) for ``ImuFactor`` with the biases carried
-    by :func:`bias_transition` factors (``GraphConfig.imu_bias_model = "gauss-markov"``)."""
-    imu = s.imu
-    p = gtsam.PreintegrationParams(np.asarray(n_gravity, dtype=float))
+    cls = gtsam.PreintegrationCombinedParams if combined else gtsam.PreintegrationParams
+    p = cls(np.asarray(n_gravity, dtype=float))
     p.setGyroscopeCovariance(np.eye(3) * max(imu.gyro_arw_rpsd, 1e-12) ** 2)
     p.setAccelerometerCovariance(np.eye(3) * max(imu.accel_vrw_rpsd, 1e-12) ** 2)
     p.setIntegrationCovariance(np.eye(3) * integration_cov)
     p.setOmegaCoriolis(np.asarray(omega_t, dtype=float))
+    if combined:
+        q_ba = 2.0 * imu.accel_markov_sd_m_s2**2 / imu.accel_markov_tau_s
+        q_bg = 2.0 * imu.gyro_markov_sd_rad_s**2 / imu.gyro_markov_tau_s
+        p.setBiasAccCovariance(np.eye(3) * max(q_ba, 1e-16))
+        p.setBiasOmegaCovariance(np.eye(3) * max(q_bg, 1e-24))
     return p
 
 
@@ -163,7 +156,7 @@ def wingman_error_factor(key_prev, key, p_prev, p, L_inv_prev, L_inv, phi: float
     w ~ N(0, (1 - phi^2) I), phi = exp(-n dt / tau) over the n keyframes between the points,
     so the error's marginal is the shared P at every point (the EKF's
     consider-state transition, :func:`fgnav.ekf.kernels.consider_transition`). Whitened
-    residual ``(L_k^-1 (l_k - p_k) - phi L_{k-1}^-1 (l_{k-1} - p_{k-1})) / sqrt(1 - phi^2)``;
+    residual ``(L_k^-1 (l_k - p_k) - phi L_{k-n}^-1 (l_{k-n} - p_{k-n})) / sqrt(1 - phi^2)``;
     a ``LinearContainerFactor`` at 0 (exact: the factor is linear).
     """
     sq = math.sqrt(max(1.0 - phi**2, 1e-12))

@@ -721,14 +721,11 @@ class _Builder:
             else:
                 pose, vel, bias, clk = self.est[u]
                 st0 = gtsam.NavState(pose, vel)
-                if self.gm_bias:
-                    params = model.imu_params_gm(s, self.frame.n_gravity(pose.translation()),
-                                                 self.omega_t, cfg.integration_cov)
-                    pim = gtsam.PreintegratedImuMeasurements(params, bias)
-                else:
-                    params = model.imu_params(s, self.frame.n_gravity(pose.translation()),
-                                              self.omega_t, cfg.integration_cov)
-                    pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+                params = model.imu_params(s, self.frame.n_gravity(pose.translation()),
+                                          self.omega_t, cfg.integration_cov,
+                                          combined=not self.gm_bias)
+                pim = (gtsam.PreintegratedImuMeasurements if self.gm_bias
+                       else gtsam.PreintegratedCombinedMeasurements)(params, bias)
                 i0 = int(self.kf_idx[k - 1])
                 g, a = ds.imu_gyro[u], ds.imu_accel[u]
                 dt = ds.dt_imu
@@ -817,13 +814,12 @@ class _Builder:
         gap restarts the chain. (A restart at every gap would take the wingman's
         still-correlated error for fresh information after every NLOS event.) The marginal of
         e_k is then exactly the wingman's P_k at every keyframe, also while its filter
-        converges; a chain
-        e_k = phi e_{k-1} + w with var(w) = (1 - phi^2) P_k instead keeps a share phi^2 of the
-        earlier, larger covariances, and the graph then believes the wingmen's start-up errors
-        persist for tau (measured, thesis_1sat without NLOS, 600 s, seed 1: host 0.432 m with
-        tau 60 s and 2.39 m with tau 300 s, against 0.32 m for the EKF at either).
-        Repeated keyframes cannot count the same slowly varying wingman error as fresh
-        information.
+        converges; a chain e_k = phi e_{k-1} + w with var(w) = (1 - phi^2) P_k instead keeps a
+        share phi^2 of the earlier, larger covariances, and the graph then believes the
+        wingmen's start-up errors persist for tau (measured, thesis_1sat without NLOS, 600 s,
+        seed 1: host 0.432 m with tau 60 s and 2.39 m with tau 300 s, against 0.32 m for the
+        EKF at either). Repeated keyframes cannot count the same slowly varying wingman error
+        as fresh information.
         """
         lk = K.point_key(w_uav, k)
         cov_e = np.asarray(cov_e, dtype=float) + np.eye(3) * 1e-8
@@ -838,8 +834,11 @@ class _Builder:
             self.n_wingman_invalid += 1
             return None
         L_inv = np.linalg.inv(L_t)
-        prior = gtsam.PriorFactorPoint3(lk, p_w_t,
-                                        gtsam.noiseModel.Gaussian.Covariance(L_t @ L_t.T))
+
+        def prior():
+            return gtsam.PriorFactorPoint3(lk, p_w_t,
+                                           gtsam.noiseModel.Gaussian.Covariance(L_t @ L_t.T))
+
         tau = self.cfg.wingman_error_tau_s
         prev = self.last_point.get(w_uav)
         gap = k - prev[0] if prev is not None else 0
@@ -848,9 +847,9 @@ class _Builder:
             add(model.wingman_error_factor(K.point_key(w_uav, prev[0]), lk, prev[1], p_w_t,
                                            prev[2], L_inv, phi), "wingman chain")
             if self.cfg.solver == "fixedlag":  # in case a rebuild's window cuts the chain
-                self.chain_start_prior[lk] = prior
+                self.chain_start_prior[lk] = prior()
         else:
-            add(prior, "wingman")
+            add(prior(), "wingman")
         vals.insert(lk, p_w_t)
         self.last_point[w_uav] = (k, p_w_t, L_inv)
         return lk
