@@ -34,14 +34,14 @@ from fgnav.sim import simulate
 def rmse3d(sol, ds, t_min_s: float = 0.0) -> float:
     """3D position RMSE [m] of a solution against truth at its epochs with t >= t_min_s."""
     idx = np.rint(sol.t / ds.dt_imu).astype(int)
-    err = sol.ecef - ds.truth_ecef[sol.uav, idx]
+    err = sol.ecef - ds.truth.ecef_m[sol.uav, idx]
     sel = sol.t >= t_min_s
     return float(np.sqrt((err[sel] ** 2).sum(-1).mean()))
 
 
 def nees(sol, ds, t_min_s: float = 60.0) -> float:
     idx = np.rint(sol.t / ds.dt_imu).astype(int)
-    err = (sol.ecef - ds.truth_ecef[sol.uav, idx])[sol.t >= t_min_s]
+    err = (sol.ecef - ds.truth.ecef_m[sol.uav, idx])[sol.t >= t_min_s]
     cov = sol.cov_ecef[sol.t >= t_min_s]
     return float(np.einsum("mi,mij,mj->m", err, np.linalg.inv(cov), err).mean())
 
@@ -67,10 +67,10 @@ def main(argv=None) -> None:
     t_sim = time.perf_counter() - t0
     print(f"scenario {scn.name}: {scn.duration_s:g} s, {ds.n_uavs} UAVs, host "
           f"{scn.gnss.host_visible} sats, wingmen {scn.gnss.wingman_visible}, seed {scn.seed}; "
-          f"{ds.t_imu.size} IMU samples per UAV; {os.cpu_count()} CPUs")
+          f"{ds.t_imu_s.size} IMU samples per UAV; {os.cpu_count()} CPUs")
     print(f"simulate: {t_sim:.1f} s   (numba warm-up/cache load: {t_warm:.1f} s)")
 
-    oracle_ranges = np.where(ds.uwb_nlos, np.nan, ds.uwb_range)
+    oracle_ranges = np.where(ds.truth.uwb_nlos, np.nan, ds.uwb_range_m)
     rows = []
 
     def timed(name, fn):

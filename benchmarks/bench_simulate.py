@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from fgnav.dataset import save_dataset
+from fgnav.measurements import save_dataset
 from fgnav.scenario import load_scenario
 from fgnav.sim import simulate
 
@@ -36,7 +36,7 @@ def main() -> None:
     names = [m for m, _ in stages] + ["end"]
     times = [t for _, t in stages] + [t1]
     print(f"scenario {scenario.name}: {ds.n_uavs} UAVs, {scenario.duration_s:.0f} s,"
-          f" {ds.t_imu.size} IMU samples per UAV")
+          f" {ds.t_imu_s.size} IMU samples per UAV")
     for i in range(len(stages)):
         print(f"  {names[i]:<28s} {times[i + 1] - times[i]:7.2f} s")
     print(f"simulate total: {t1 - t0:.2f} s (target < 30 s)")

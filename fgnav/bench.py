@@ -38,14 +38,24 @@ import platform
 import sys
 import time
 import traceback
+from importlib.metadata import version
 from pathlib import Path
 
+import numba
 import numpy as np
+import scipy
 
+from fgnav import __version__
+from fgnav.metrics import position_metrics
+from fgnav.nlos import improved_rwgh, rwgh
+from fgnav.pipelines import RunContext, catalogue, get
 from fgnav.report import write_atomic
+from fgnav.scenario import load_scenario, scenario_to_dict
+from fgnav.sim import simulate
+from fgnav.sweep import jsonable
 
 __all__ = ["machine_info", "time_rwgh", "default_pipelines", "run_bench", "format_summary",
-           "main_bench"]
+           "bench_to_file"]
 
 EKF_ESTIMATORS = ("tc", "ekf")
 """Estimators timed in the ``pipelines`` section; every other one is a graph benchmark."""
@@ -60,20 +70,13 @@ DEFAULT_GRAPH = ("isam2:irwgh", "isam2:acauchy", "fixedlag:acauchy", "swarm-slid
 
 
 def default_pipelines() -> list[str]:
-    """Every registered EKF pipeline, and the graph pipelines of :data:`DEFAULT_GRAPH`."""
-    from fgnav.pipelines import REGISTRY, resolve_names
-
-    names = resolve_names("all")
-    return [n for n in names if REGISTRY[n].estimator in EKF_ESTIMATORS or n in DEFAULT_GRAPH]
+    """Every EKF pipeline of the catalogue, and the graph pipelines of :data:`DEFAULT_GRAPH`."""
+    cat = catalogue()
+    return [n for n, s in cat.items() if s.estimator in EKF_ESTIMATORS or n in DEFAULT_GRAPH]
 
 
 def machine_info() -> dict:
     """CPU count, platform and the versions the timings depend on."""
-    import numba
-    import scipy
-
-    from fgnav import __version__
-
     try:
         usable = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
@@ -91,14 +94,7 @@ def machine_info() -> dict:
         "fgnav": __version__,
         "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
     }
-    try:
-        from importlib.metadata import version
-
-        import gtsam  # noqa: F401
-
-        info["gtsam"] = version("gtsam")
-    except Exception:  # gtsam is optional for the EKF benchmarks
-        info["gtsam"] = None
+    info["gtsam"] = version("gtsam")
     return info
 
 
@@ -121,13 +117,11 @@ def time_rwgh(ds, n_epochs: int = 200, repeat: int = 3) -> dict:
         solves at the first epoch), ``median_error_m`` (3D, against the true host); and
         ``n_epochs``, ``nlos_epochs`` (epochs with at least one NLOS range), ``repeat``.
     """
-    from fgnav.nlos import improved_rwgh, rwgh
-
     k_imu = ds.uwb_imu_index
-    ok = np.flatnonzero(np.all(np.isfinite(ds.uwb_range), axis=0))
+    ok = np.flatnonzero(np.all(np.isfinite(ds.uwb_range_m), axis=0))
     picks = ok[np.unique(np.linspace(0, ok.size - 1, min(n_epochs, ok.size)).astype(int))]
     funcs = {"classic": rwgh, "improved": improved_rwgh}
-    epochs = [(ds.truth_ecef[1:, k_imu[m]], ds.uwb_range[:, m], ds.truth_ecef[0, k_imu[m]])
+    epochs = [(ds.truth.ecef_m[1:, k_imu[m]], ds.uwb_range_m[:, m], ds.truth.ecef_m[0, k_imu[m]])
               for m in picks]
     for anchors, ranges, _ in epochs[:5]:  # warm-up: imports, caches
         for f in funcs.values():
@@ -147,7 +141,7 @@ def time_rwgh(ds, n_epochs: int = 200, repeat: int = 3) -> dict:
             errs[name].append(float(np.linalg.norm(res.position - host)))
             solves.setdefault(name, int(res.n_solves))
     out = {"n_epochs": len(epochs), "repeat": repeat,
-           "nlos_epochs": int(np.sum(ds.uwb_nlos[:, picks].any(axis=0))),
+           "nlos_epochs": int(np.sum(ds.truth.uwb_nlos[:, picks].any(axis=0))),
            "anchors": "true wingman positions", "prior": None}
     for name in funcs:
         us = np.asarray(times[name]) * 1e6
@@ -159,9 +153,7 @@ def time_rwgh(ds, n_epochs: int = 200, repeat: int = 3) -> dict:
 
 def _run_pipelines(ctx, names: list[str], say, out: dict, checkpoint) -> dict:
     """Time ``names`` one after the other on ``ctx``, filling ``out`` (name -> result)."""
-    from fgnav.pipelines import get
-
-    duration = float(ctx.ds.t_imu[-1])
+    duration = float(ctx.ds.t_imu_s[-1])
     for name in names:
         say(f"pipeline {name}")
         t0 = time.perf_counter()
@@ -178,7 +170,7 @@ def _run_pipelines(ctx, names: list[str], say, out: dict, checkpoint) -> dict:
             "wall_s": wall,
             "real_time_factor": duration / wall if wall > 0 else None,
             "modes": {r.mode: {"runtime_s": r.runtime_s,
-                               "host_rmse_3d_m": ctx.metrics(r.host)["rmse_3d_m"]}
+                               "host_rmse_3d_m": position_metrics(r.host, ctx.ds).rmse_3d_m}
                       for r in results},
         }
         checkpoint()
@@ -200,10 +192,6 @@ def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int 
     checkpoint : callable(dict), optional
         Called with the document so far (``"complete": False``) after every stage.
     """
-    from fgnav.pipelines import REGISTRY, RunContext, resolve_names
-    from fgnav.scenario import load_scenario, scenario_to_dict
-    from fgnav.sim import simulate
-
     say = progress or (lambda _msg: None)
     t_total = time.perf_counter()
 
@@ -212,10 +200,10 @@ def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int 
             doc["total_wall_s"] = time.perf_counter() - t_total
             checkpoint(doc)
 
-    resolve_names("all")  # registers the plugins' pipelines
+    cat = catalogue()
     names = default_pipelines() if pipelines is None else list(pipelines)
-    ekf_names = [n for n in names if REGISTRY[n].estimator in EKF_ESTIMATORS]
-    graph_names = [n for n in names if REGISTRY[n].estimator not in EKF_ESTIMATORS]
+    ekf_names = [n for n in names if cat[n].estimator in EKF_ESTIMATORS]
+    graph_names = [n for n in names if cat[n].estimator not in EKF_ESTIMATORS]
     duration = float(scenario.duration_s)
     doc: dict = {"format": "fgnav-bench/1", "complete": False,
                  "scenario": scenario_to_dict(scenario), "duration_s": duration,
@@ -224,10 +212,10 @@ def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int 
     say("warm-up (numba JIT cache) on a 5 s run")
     t0 = time.perf_counter()
     tiny = simulate(load_scenario("quick", duration_s=5.0))
-    tiny_ctx = RunContext(tiny, 0.0)
+    tiny_ctx = RunContext(tiny, scenario.estimators)
     for name in names:
         try:
-            REGISTRY[name].run(tiny_ctx)
+            cat[name].run(tiny_ctx)
         except Exception:  # a failure here shows again, recorded, in the timed run
             pass
     del tiny, tiny_ctx
@@ -242,12 +230,12 @@ def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int 
     doc["simulate"] = {
         "total_s": t_sim,
         "stages_s": {msg: end - start for (msg, start), end in zip(marks, ends, strict=True)},
-        "imu_samples_per_uav": int(ds.t_imu.size),
+        "imu_samples_per_uav": int(ds.t_imu_s.size),
         "n_uavs": int(ds.n_uavs),
     }
     save()
 
-    ctx = RunContext(ds)
+    ctx = RunContext(ds, scenario.estimators)
     say("wingmen TC filters (shared)")
     t0 = time.perf_counter()
     ctx.wingmen  # noqa: B018 - runs the shared wingmen filters once, timed here
@@ -264,9 +252,7 @@ def run_bench(scenario, *, pipelines: list[str] | None = None, rwgh_epochs: int 
         _run_pipelines(ctx, graph_names, say, doc["graph"]["pipelines"], save)
     else:
         doc["graph"] = {"status": "skipped",
-                        "reason": "no graph pipelines (isam2:*, batch:*, ...) registered in"
-                        " fgnav.pipelines.REGISTRY" if pipelines is None else
-                        "no graph pipeline among --pipelines"}
+                        "reason": "no graph pipeline among --pipelines"}
     del ctx, ds
 
     doc["ratios"] = _ratios(doc)
@@ -359,23 +345,16 @@ def format_summary(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def main_bench(args) -> int:
-    """``fgnav bench``: write ``bench.json`` and print the summary."""
-    from fgnav.cli import _load, _stderr_progress
-    from fgnav.pipelines import resolve_names
-    from fgnav.sweep import jsonable
-
-    say = _stderr_progress(not args.quiet)
-    scenario = _load(args)  # default thesis_8sats
-    names = resolve_names(args.pipelines) if args.pipelines else None
-    out = Path(args.out)
+def bench_to_file(scenario, out: Path, *, pipelines: list[str] | None = None,
+                  rwgh_epochs: int = 200, progress=None) -> dict:
+    """Run :func:`run_bench` and write ``bench.json`` to ``out`` (atomically, after every
+    stage, so an interrupted run keeps what it measured); returns the document."""
+    out = Path(out)
 
     def write(doc: dict) -> None:
         write_atomic(out, json.dumps(jsonable(doc), indent=1, allow_nan=False) + "\n")
 
-    doc = run_bench(scenario, pipelines=names, rwgh_epochs=args.rwgh_epochs, progress=say,
+    doc = run_bench(scenario, pipelines=pipelines, rwgh_epochs=rwgh_epochs, progress=progress,
                     checkpoint=write)
     write(doc)
-    print(format_summary(doc))
-    print(f"wrote {out}")
-    return 0
+    return doc

@@ -12,8 +12,14 @@ import sys
 import time
 from pathlib import Path
 
-from fgnav.dataset import DatasetError
-from fgnav.scenario import ScenarioError, load_scenario
+from fgnav.bench import bench_to_file, format_summary
+from fgnav.config import EstimatorConfig
+from fgnav.errors import ConfigError, FgnavError
+from fgnav.experiment import check_warmup, describe_dataset, run
+from fgnav.measurements import load_dataset, save_dataset
+from fgnav.pipelines import catalogue, resolve_names
+from fgnav.scenario import load_scenario, parse_override
+from fgnav.sim import simulate
 
 EXIT_CONFIG = 2
 
@@ -56,9 +62,6 @@ def _stderr_progress(enabled: bool):
 
 
 def cmd_simulate(args) -> int:
-    from fgnav.dataset import save_dataset
-    from fgnav.sim import simulate
-
     scenario = _load(args)
     say = _stderr_progress(not args.quiet and sys.stderr.isatty())
     ds = simulate(scenario, progress=say)
@@ -68,35 +71,42 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def describe_dataset(ds) -> str:
-    """A short human-readable summary of a dataset."""
-    import numpy as np
-
-    s = ds.scenario
-    vis = np.isfinite(ds.gnss_pr).sum(-1)
-    n_nlos = ds.uwb_nlos.sum(0)
-    lines = [
-        f"scenario {s.name!r} seed {s.seed}: {ds.n_uavs} UAVs (1 host + {ds.n_wingmen} wingmen),"
-        f" {ds.t_imu[-1]:.0f} s",
-        f"  IMU   {ds.t_imu.size} samples per UAV at {1 / ds.dt_imu:.0f} Hz",
-        f"  GNSS  {ds.t_gnss.size} epochs, constellation {ds.gnss_sat_ecef.shape[1]} satellites;"
-        f" visible host {vis[0].min()}-{vis[0].max()},"
-        f" wingmen {vis[1:].min() if ds.n_wingmen else 0}-{vis[1:].max() if ds.n_wingmen else 0}",
-        f"  UWB   {ds.t_uwb.size} epochs x {ds.n_wingmen} links;"
-        f" NLOS {100 * ds.uwb_nlos.mean():.1f} % of samples,"
-        f" at most {n_nlos.max()} links at once",
-        f"  range host-wingman {ds.truth_range.min():.0f}-{ds.truth_range.max():.0f} m,"
-        f" host height {ds.truth_lla[0, :, 2].min():.0f}-{ds.truth_lla[0, :, 2].max():.0f} m,"
-        f" host speed {np.linalg.norm(ds.truth_vel_enu[0], axis=-1).min():.0f}-"
-        f"{np.linalg.norm(ds.truth_vel_enu[0], axis=-1).max():.0f} m/s",
-    ]
-    return "\n".join(lines)
-
-
 def cmd_run(args) -> int:
-    from fgnav.experiment import main_run
-
-    return main_run(args)
+    if args.pipelines == "list":
+        for name, spec in catalogue().items():
+            print(f"{name:24s} {spec.description}")
+        return 0
+    tty = sys.stderr.isatty() and not args.quiet
+    say = _stderr_progress(tty)
+    if args.dataset is not None:
+        if args.scenario:
+            raise ConfigError("dataset", "--dataset takes the data from the file; drop SCENARIO")
+        if args.seed is not None or args.duration is not None:
+            raise ConfigError("dataset", "--seed and --duration choose what to simulate; a"
+                              " recorded dataset has neither (drop them)")
+        ds = load_dataset(args.dataset)
+        base = ds.scenario.estimators if ds.scenario is not None else EstimatorConfig()
+        config = base.with_overrides([parse_override(o) for o in args.overrides])
+        names = resolve_names(args.pipelines, truth=ds.truth is not None)
+    else:
+        scenario = _load(args)
+        names = resolve_names(args.pipelines)
+        check_warmup(scenario.duration_s, "duration_s")
+        ds = simulate(scenario, progress=say)
+        config = scenario.estimators
+    check_warmup(float(ds.t_gnss_s[-1]) if ds.t_gnss_s.size else 0.0, "dataset")
+    print(describe_dataset(ds))
+    outcome = run(ds, names, config, out=args.out, exponent_sweep_table=args.exponent_sweep,
+                  figures=args.figures, progress=tty, say=say)
+    md = outcome.markdown
+    print()
+    print(md[md.index("Host position errors"):])
+    print(f"wrote {outcome.out_dir}/ (report.json, report.md)")
+    failed = [p["name"] for p in outcome.report["pipelines"] if p.get("status") == "failed"]
+    if failed:
+        print(f"fgnav: {len(failed)} pipeline(s) failed: {', '.join(failed)} (see report.md)",
+              file=sys.stderr)
+    return outcome.status
 
 
 def cmd_sweep(args) -> int:
@@ -106,9 +116,15 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from fgnav.bench import main_bench
-
-    return main_bench(args)
+    say = _stderr_progress(not args.quiet)
+    scenario = _load(args)  # default thesis_8sats
+    check_warmup(scenario.duration_s, "duration_s")
+    names = resolve_names(args.pipelines) if args.pipelines else None
+    doc = bench_to_file(scenario, args.out, pipelines=names, rwgh_epochs=args.rwgh_epochs,
+                        progress=say)
+    print(format_summary(doc))
+    print(f"wrote {args.out}")
+    return 0
 
 
 def _positive_int(text: str) -> int:
@@ -206,7 +222,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ScenarioError, DatasetError) as exc:
+    except FgnavError as exc:
         print(f"fgnav: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except KeyboardInterrupt:

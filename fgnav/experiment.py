@@ -1,217 +1,225 @@
-"""``fgnav run``: simulate (or load) a dataset, run the pipelines on it, print the thesis-style
-tables and write the run folder (``report.json``, ``report.md``)."""
+"""``fgnav run`` as a library function: simulate (or take) a dataset, run pipelines on it, score
+them where truth exists, and write the run folder (``report.json``, ``report.md``, figures).
+
+:func:`run_pipelines` runs named pipelines on one dataset (a failing pipeline becomes a failed
+row, the others go on); :func:`build_report` turns their results into the ``report.json``
+document (schema: ``docs/pipelines.md``); :func:`run` does the whole job for the CLI.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from fgnav.cli import _load, _stderr_progress, describe_dataset
+import numpy as np
 
-__all__ = ["main_run", "run_experiment", "build_report"]
+from fgnav import __version__
+from fgnav.config import EstimatorConfig
+from fgnav.ekf import run_cooperative
+from fgnav.errors import ConfigError
+from fgnav.measurements import Dataset
+from fgnav.metrics import DEFAULT_WARMUP_S, nlos_scores, position_metrics
+from fgnav.nlos.processors import Rwgh
+from fgnav.pipelines import PipelineResult, RunContext, get
+from fgnav.report import render_markdown, write_report
+from fgnav.scenario import scenario_to_dict
+from fgnav.solution import Solution
+
+__all__ = ["run", "run_pipelines", "build_report", "describe_dataset", "exponent_sweep",
+           "RunOutcome", "check_warmup"]
 
 
-def _progress_bar(names, enabled):
+def describe_dataset(ds: Dataset) -> str:
+    """A short human-readable summary of a dataset."""
+    vis = np.isfinite(ds.gnss_pr_m).sum(-1)
+    s = ds.scenario
+    head = (f"scenario {s.name!r} seed {s.seed}: " if s is not None else "recorded dataset: ")
+    lines = [
+        head + f"{ds.n_uavs} UAVs (1 host + {ds.n_wingmen} wingmen),"
+        f" {ds.t_imu_s[-1] - ds.t_imu_s[0]:.0f} s",
+        f"  IMU   {ds.t_imu_s.size} samples per UAV at {1 / ds.dt_imu:.0f} Hz",
+        f"  GNSS  {ds.t_gnss_s.size} epochs, {ds.gnss_sat_ecef_m.shape[1]} satellites;"
+        f" visible host {vis[0].min()}-{vis[0].max()},"
+        f" wingmen {vis[1:].min() if ds.n_wingmen else 0}-{vis[1:].max() if ds.n_wingmen else 0}",
+    ]
+    if ds.truth is None:
+        lines.append(f"  UWB   {ds.t_uwb_s.size} epochs x {ds.n_wingmen} links; no truth given")
+        return "\n".join(lines)
+    tr = ds.truth
+    speed = np.linalg.norm(tr.vel_enu_mps[0], axis=-1)
+    lines += [
+        f"  UWB   {ds.t_uwb_s.size} epochs x {ds.n_wingmen} links;"
+        f" NLOS {100 * tr.uwb_nlos.mean():.1f} % of samples,"
+        f" at most {tr.uwb_nlos.sum(0).max()} links at once",
+        f"  range host-wingman {tr.range_m.min():.0f}-{tr.range_m.max():.0f} m,"
+        f" host height {tr.lla[0, :, 2].min():.0f}-{tr.lla[0, :, 2].max():.0f} m,"
+        f" host speed {speed.min():.0f}-{speed.max():.0f} m/s",
+    ]
+    return "\n".join(lines)
+
+
+def check_warmup(duration_s: float, key: str, warmup_s: float = DEFAULT_WARMUP_S) -> None:
+    """Refuse a run with no epoch after the warm-up, before anything is computed."""
+    if duration_s <= warmup_s:
+        raise ConfigError(key, f"the run ({duration_s:g} s) must be longer than the"
+                          f" {warmup_s:g} s warm-up after which errors are scored")
+
+
+def run_pipelines(ctx: RunContext, names: list[str], *, progress: bool = False
+                  ) -> tuple[list[PipelineResult], list[dict]]:
+    """Run pipelines ``names`` on ``ctx.ds`` in order.
+
+    Returns
+    -------
+    results : list of PipelineResult
+        One per pipeline and mode that finished.
+    failures : list of dict
+        ``{"name", "status": "failed", "error"}`` for each pipeline that raised; the others
+        still ran.
+    """
     from tqdm import tqdm
 
-    return tqdm(total=len(names), desc="pipelines", unit="pipeline", disable=not enabled,
-                file=sys.stderr, leave=False)
-
-
-def run_experiment(ds, names, *, progress=False, warmup_s=None, ekf_cfg=None):
-    """Run pipelines ``names`` on dataset ``ds``; returns (results, context)."""
-    from fgnav.metrics import DEFAULT_WARMUP_S
-    from fgnav.pipelines import RunContext, get
-
-    ctx = RunContext(ds, DEFAULT_WARMUP_S if warmup_s is None else warmup_s, ekf_cfg)
-    results = []
-    bar = _progress_bar(names, progress)
+    results: list[PipelineResult] = []
+    failures: list[dict] = []
+    bar = tqdm(total=len(names), desc="pipelines", unit="pipeline", disable=not progress,
+               file=sys.stderr, leave=False)
     try:
         for name in names:
             bar.set_postfix_str(name)
-            results.extend(get(name).run(ctx))
+            try:
+                results.extend(get(name).run(ctx))
+            except Exception as exc:  # one pipeline's failure keeps every other result
+                failures.append({"name": name, "status": "failed",
+                                 "error": f"{type(exc).__name__}: {exc}"})
             bar.update()
     finally:
         bar.close()
-    return results, ctx
+    return results, failures
 
 
-def _row(ctx, r) -> dict:
-    row = {
-        "name": r.name,
-        "estimator": r.estimator,
-        "nlos": r.nlos,
-        "mode": r.mode,
-        "reads_truth": r.reads_truth,
-        "host": ctx.metrics(r.host),
-        "runtime_s": r.runtime_s,
-    }
+def _solution_stats(sol: Solution) -> dict:
+    """Truth-free summary of a solution: epochs and the position 1-sigma it claims."""
+    sd = np.sqrt(np.clip(np.trace(sol.cov_ecef, axis1=1, axis2=2), 0.0, None))
+    ok = np.isfinite(sd)
+    return {"n_epochs": int(sol.t.size),
+            "pos_sd_3d_m_mean": float(np.mean(sd[ok])) if ok.any() else None,
+            "pos_sd_3d_m_max": float(np.max(sd[ok])) if ok.any() else None}
+
+
+def _row(ds: Dataset, r: PipelineResult, warmup_s: float) -> dict:
+    score = (lambda s: position_metrics(s, ds, warmup_s).as_dict()) if ds.truth is not None \
+        else _solution_stats
+    row = {"name": r.name, "estimator": r.estimator, "nlos": r.nlos, "mode": r.mode,
+           "status": "ok", "reads_truth": r.reads_truth, "host": score(r.host),
+           "runtime_s": r.runtime_s}
     if r.uavs is not None:
-        row["uavs"] = [dict(uav=s.uav, **ctx.metrics(s)) for s in r.uavs]
+        row["uavs"] = [dict(uav=s.uav, **score(s)) for s in r.uavs]
     row.update(r.extras)
+    if r.record is not None:
+        if ds.truth is not None:
+            row.update(nlos_scores(ds, r.record))
+        if r.record.rejected is not None:
+            row["rwgh_epochs_rejected"] = int(r.record.rejected.sum())
     if r.host.info.get("failures"):
         row["failures"] = r.host.info["failures"]
     return row
 
 
-def build_report(ds, results, ctx) -> dict:
-    """The ``report.json`` document (schema: README, "report.json")."""
-    from fgnav import __version__
-    from fgnav.scenario import scenario_to_dict
-
+def build_report(ds: Dataset, results: list[PipelineResult], ctx: RunContext, *,
+                 failures: list[dict] | None = None, warmup_s: float = DEFAULT_WARMUP_S
+                 ) -> dict:
+    """The ``report.json`` document (schema: ``docs/pipelines.md``)."""
+    s = ds.scenario
+    truth = ds.truth is not None
     return {
         "fgnav_version": __version__,
-        "scenario": scenario_to_dict(ds.scenario),
-        "seed": ds.scenario.seed,
-        "duration_s": ds.scenario.duration_s,
-        "warmup_s": ctx.warmup_s,
-        "evaluation": "host position at the GNSS epochs after the warm-up; truth from the"
-        " simulator; ENU axes at the scenario origin",
+        "scenario": scenario_to_dict(s) if s is not None else None,
+        "estimators": dataclasses.asdict(ctx.config),
+        "seed": s.seed if s is not None else None,
+        "duration_s": float(ds.t_imu_s[-1] - ds.t_imu_s[0] + ds.dt_imu),
+        "warmup_s": warmup_s,
+        "truth": truth,
+        "evaluation": ("host position at the GNSS epochs after the warm-up; ENU axes at the"
+                       " origin" if truth else "no truth was given: solutions are not scored;"
+                       " rows give the epochs and the position sigma each solution claims"),
         "shared": {"wingmen_ekf_runtime_s": ctx.wingmen_runtime_s},
-        "pipelines": [_row(ctx, r) for r in results],
+        "pipelines": [_row(ds, r, warmup_s) for r in results] + list(failures or []),
     }
 
 
-def thesis_style_tables(report: dict) -> list[str]:
-    """Tables 7.x (ekf:none -> ekf:detect) and 8.x (ekf:none -> ekf:irwgh) when both ran."""
-    from fgnav.report import format_thesis_table
-
-    rows = {p["name"]: p for p in report["pipelines"] if p["mode"] == "causal"}
-    n_sat = report["scenario"]["gnss"]["host_visible"]
-    out = []
-    for method in ("detect", "irwgh"):
-        a, b = rows.get("ekf:none"), rows.get(f"ekf:{method}")
-        if a and b:
-            out.append(format_thesis_table(a["host"], b["host"], method, n_sat, "ekf:none",
-                                           f"ekf:{method}"))
-    return out
-
-
-def render_markdown(report: dict, dataset_summary: str) -> str:
-    from fgnav.report import format_pipeline_table, format_uav_table
-
-    lines = [
-        f"# fgnav run: {report['scenario']['name']} (seed {report['seed']})",
-        "",
-        "```",
-        dataset_summary,
-        "```",
-        "",
-        f"Host position errors at the GNSS epochs after a {report['warmup_s']:.0f} s warm-up;"
-        " x/y/z are ECEF axes (the thesis' axes), E/N/U the local level at the origin."
-        " NEES: mean position NEES (3 DoF, consistent = 3). Pipelines marked (bound) read the"
-        " true NLOS mask.",
-        "",
-    ]
-    for t in thesis_style_tables(report):
-        lines += [t, ""]
-    lines += ["## All pipelines", "", format_pipeline_table(report["pipelines"]), ""]
-    uav_table = format_uav_table(report["pipelines"])
-    if uav_table:
-        lines += ["## Every UAV (joint swarm graphs)", "",
-                  "3D RMSE (m) of each UAV's own solution, same epochs as above.", "",
-                  uav_table, ""]
-    if "exponent_sweep" in report:
-        from fgnav.report import thesis_tables
-
-        thesis = thesis_tables()["table_6_1"]
-        ref = dict(zip(thesis["exponent"], thesis["rmse_m"], strict=True))
-        lines += ["## Improved RWGH weight exponent (thesis Table 6.1)", "",
-                  "| exponent p | host 3D RMSE (m) | thesis RMSE (m) |", "|---|---|---|"]
-        for r in report["exponent_sweep"]:
-            th = ref.get(r["exponent"])
-            lines.append(f"| {r['exponent']} | {r['rmse_3d_m']:.4f} |"
-                         f" {'-' if th is None else f'{th:.2f}'} |")
-        lines += ["", "The thesis does not say which RMSE its Table 6.1 is (3D or one axis);"
-                  " ours is the host's 3D RMSE.", ""]
-    det = [(p["name"], p["nlos_detection"]) for p in report["pipelines"] if "nlos_detection" in p]
-    if det:
-        lines += ["## NLOS detection (per sample, against the true mask)", "",
-                  "| pipeline | precision | recall | mean delay (s) | missed events |",
-                  "|---|---|---|---|---|"]
-        for name, d in det:
-            lines.append(f"| {name} | {d['precision']:.3f} | {d['recall']:.3f} |"
-                         f" {d['mean_delay_s']:.2f} | {d['missed_events']}/{d['n_events']} |")
-        lines += ["", "Distances fed to the filter, RMSE against the TRUE distance (m):", "",
-                  "| pipeline | wingman 1 | wingman 5 | wingman 9 | all | NLOS samples |",
-                  "|---|---|---|---|---|---|"]
-        for p in report["pipelines"]:
-            d = p.get("distance_rmse_m")
-            if d:
-                w = d["thesis_wingmen_1_5_9"]
-                f = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
-                lines.append(f"| {p['name']} | {f(w.get('1'))} | {f(w.get('5'))} |"
-                             f" {f(w.get('9'))} | {f(d['all'])} | {f(d['nlos_samples'])} |")
-        lines.append("")
-    return "\n".join(lines)
+def exponent_sweep(ctx: RunContext, exponents=(2, 4, 6, 8, 10), *,
+                   warmup_s: float = DEFAULT_WARMUP_S) -> list[dict]:
+    """Thesis Table 6.1: ``ekf:irwgh`` host RMSE for each weight exponent p (same dataset)."""
+    ds = ctx.ds
+    rows = []
+    for p in exponents:
+        t0 = time.perf_counter()
+        cfg = dataclasses.replace(ctx.config.nlos, rwgh_exponent=float(p))
+        proc = Rwgh(ds, True, cfg, ctx.uwb_sigma_m)
+        host = run_cooperative(ds, ctx.wingmen, ctx.config.ekf, proc)
+        m = position_metrics(host, ds, warmup_s).as_dict()
+        rows.append({"exponent": p, "rmse_3d_m": m["rmse_3d_m"], "rmse_ecef_m": m["rmse_ecef_m"],
+                     "runtime_s": time.perf_counter() - t0})
+    return rows
 
 
-def default_out_dir(ds) -> Path:
+@dataclass(frozen=True)
+class RunOutcome:
+    """What :func:`run` produced: the report, its folder and the exit status (1: some
+    pipeline failed)."""
+
+    report: dict
+    markdown: str
+    out_dir: Path
+    status: int
+
+
+def default_out_dir(ds: Dataset) -> Path:
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("results") / f"{ds.scenario.name}-{ds.scenario.seed}-{stamp}"
+    s = ds.scenario
+    return Path("results") / (f"{s.name}-{s.seed}-{stamp}" if s is not None else f"run-{stamp}")
 
 
-def _check_warmup(duration_s: float, key: str) -> None:
-    """Errors are scored after the warm-up (:data:`fgnav.metrics.DEFAULT_WARMUP_S`): refuse a
-    run with no epoch after it before anything is computed."""
-    from fgnav.metrics import DEFAULT_WARMUP_S
-    from fgnav.scenario import ScenarioError
+def run(ds: Dataset, names: list[str], config: EstimatorConfig, *, out: Path | None = None,
+        exponent_sweep_table: bool = False, figures: bool = True, progress: bool = False,
+        say=None) -> RunOutcome:
+    """Run ``names`` on ``ds`` with ``config`` and write the run folder.
 
-    if duration_s <= DEFAULT_WARMUP_S:
-        raise ScenarioError(key, f"the run ({duration_s:g} s) must be longer than the"
-                            f" {DEFAULT_WARMUP_S:g} s warm-up after which errors are scored")
-
-
-def main_run(args) -> int:
-    from fgnav.dataset import load_dataset
-    from fgnav.pipelines import REGISTRY, resolve_names
-    from fgnav.report import write_report
-    from fgnav.sim import simulate
-
-    tty = sys.stderr.isatty() and not args.quiet
-    say = _stderr_progress(tty)
-    if args.pipelines == "list":
-        resolve_names("all")
-        for name, spec in REGISTRY.items():
-            print(f"{name:24s} {spec.description}")
-        return 0
-    names = resolve_names(args.pipelines)
-    if args.dataset is not None:
-        if args.overrides or args.scenario:
-            from fgnav.scenario import ScenarioError
-
-            raise ScenarioError("dataset", "--dataset takes the scenario from the file; drop"
-                                " SCENARIO and --set")
-        ds = load_dataset(args.dataset)
-    else:
-        scenario = _load(args)
-        _check_warmup(scenario.duration_s, "duration_s")
-        ds = simulate(scenario, progress=say)
-    _check_warmup(float(ds.t_gnss[-1]), "dataset")
+    Parameters
+    ----------
+    ds : Dataset
+        Simulated or recorded measurements (truth optional).
+    names : list of str
+        Pipeline names (:func:`fgnav.pipelines.resolve_names`).
+    config : EstimatorConfig
+        The estimators' sections.
+    out : Path, optional
+        Run folder; default ``results/<scenario>-<seed>-<timestamp>``.
+    exponent_sweep_table : bool
+        Also run the thesis Table 6.1 exponent sweep (needs truth).
+    figures : bool
+        Write the PNG figures.
+    """
     summary = describe_dataset(ds)
-    print(summary)
     t0 = time.perf_counter()
-    results, ctx = run_experiment(ds, names, progress=tty)
-    report = build_report(ds, results, ctx)
-    if getattr(args, "exponent_sweep", False):
-        from fgnav.pipelines import exponent_sweep
-
-        say("exponent sweep (thesis Table 6.1)")
+    ctx = RunContext(ds, config)
+    results, failures = run_pipelines(ctx, names, progress=progress)
+    report = build_report(ds, results, ctx, failures=failures)
+    if exponent_sweep_table:
+        ds.require_truth("the exponent sweep")
+        if say:
+            say("exponent sweep (thesis Table 6.1)")
         report["exponent_sweep"] = exponent_sweep(ctx)
     report["total_runtime_s"] = time.perf_counter() - t0
     md = render_markdown(report, summary)
-    out = args.out or default_out_dir(ds)
-    pj, _ = write_report(out, report, md)
-    if getattr(args, "figures", True):
-        try:
-            from fgnav.plots import write_figures
-        except ImportError:
-            write_figures = None
-        if write_figures is not None:
-            write_figures(out, ds, results, ctx)
-    print()
-    print(md[md.index("Host position errors"):])
-    print(f"wrote {pj.parent}/ (report.json, report.md)")
-    return 0
+    out = Path(out) if out is not None else default_out_dir(ds)
+    write_report(out, report, md)
+    if figures:
+        from fgnav.plots import write_figures
+
+        write_figures(out, ds, results, DEFAULT_WARMUP_S)
+    return RunOutcome(report=report, markdown=md, out_dir=out, status=1 if failures else 0)

@@ -1,5 +1,5 @@
 """Accuracy and consistency metrics: RMSE per axis (ECEF x/y/z and local E/N/U), 3D RMSE,
-improvement factors, position NEES, and NLOS detection scores.
+position NEES, NLOS detection scores and the accuracy of the ranges an NLOS processing fed.
 
 All position metrics are evaluated on the GNSS epoch grid (1 Hz by default) after a warm-up
 (default the first 60 s), the same samples for every pipeline, so tables compare like with like.
@@ -13,14 +13,14 @@ import numpy as np
 from scipy.stats import chi2
 
 from fgnav import geodesy
-from fgnav.dataset import Dataset
+from fgnav.measurements import Dataset
 from fgnav.solution import Solution
 
 __all__ = [
     "DEFAULT_WARMUP_S",
     "PositionMetrics",
     "position_metrics",
-    "improvement_factors",
+    "nlos_scores",
     "DetectionScores",
     "detection_scores",
     "evaluation_times",
@@ -35,7 +35,7 @@ NEES_BOUNDS_95_3DOF = (float(chi2.ppf(0.025, 3)), float(chi2.ppf(0.975, 3)))
 
 def evaluation_times(ds: Dataset, warmup_s: float = DEFAULT_WARMUP_S) -> np.ndarray:
     """The metric grid: GNSS epoch times at or after ``warmup_s``."""
-    t = ds.t_gnss[ds.t_gnss >= warmup_s - 1e-9]
+    t = ds.t_gnss_s[ds.t_gnss_s >= warmup_s - 1e-9]
     if t.size == 0:
         raise ValueError(f"no evaluation epochs: the run is shorter than the warm-up {warmup_s} s")
     return t
@@ -71,7 +71,7 @@ def position_errors(sol: Solution, ds: Dataset, t_eval) -> tuple[np.ndarray, np.
     """Position error (estimate - truth) in ECEF (N, 3) and the solution's covariance (N, 3, 3)."""
     rows = sol.at(t_eval)
     k = np.rint(np.asarray(t_eval) / ds.dt_imu).astype(np.int64)
-    err = sol.ecef[rows] - ds.truth_ecef[sol.uav, k]
+    err = sol.ecef[rows] - ds.truth.ecef_m[sol.uav, k]
     return err, sol.cov_ecef[rows]
 
 
@@ -110,13 +110,6 @@ def position_metrics(sol: Solution, ds: Dataset, warmup_s: float = DEFAULT_WARMU
         n_epochs=int(t_eval.size),
         warmup_s=float(warmup_s),
     )
-
-
-def improvement_factors(before: PositionMetrics, after: PositionMetrics) -> dict:
-    """RMSE ratio before / after per ECEF axis and in 3D (> 1 means ``after`` is better)."""
-    out = {ax: before.rmse_ecef_m[ax] / after.rmse_ecef_m[ax] for ax in ("x", "y", "z")}
-    out["3d"] = before.rmse_3d_m / after.rmse_3d_m
-    return out
 
 
 @dataclass(frozen=True)
@@ -177,3 +170,44 @@ def detection_scores(flags, truth_mask, t_s) -> DetectionScores:
         n_events=int(n_events),
         false_alarm_rate=float(fp / n_los) if n_los else float("nan"),
     )
+
+
+def _rms(x) -> float | None:
+    x = np.asarray(x, dtype=float)
+    return float(np.sqrt(np.mean(x**2))) if x.size else None
+
+
+def nlos_scores(ds: Dataset, record) -> dict:
+    """Report keys of one NLOS processing (needs truth).
+
+    ``nlos_detection``: :func:`detection_scores` of the record's flags against the true mask;
+    ``distance_rmse_m``: RMSE of the ranges fed to the filter against the TRUE distance (per
+    wingman, all samples and NLOS samples only, and the raw ranges' NLOS samples for scale);
+    ``rwgh_solves_per_epoch``: subset solves (RWGH only); ``rwgh_epochs_rejected``: epochs whose
+    ranges were all dropped (RWGH only).
+    """
+    truth = ds.require_truth("NLOS scoring")
+    mask = truth.uwb_nlos
+    out: dict = {"nlos_detection": detection_scores(record.flags, mask, ds.t_uwb_s).as_dict()}
+    err = record.ranges_used - truth.range_m
+    ok = np.isfinite(err)
+    per = {str(w + 1): {"all": _rms(err[w, ok[w]]), "nlos_samples": _rms(err[w, ok[w] & mask[w]])}
+           for w in range(ds.n_wingmen)}
+    out["distance_rmse_m"] = {
+        "reference": "true distance",
+        "per_wingman": per,
+        "thesis_wingmen_1_5_9": {k: per[k]["all"] for k in ("1", "5", "9") if k in per},
+        "all": _rms(err[ok]),
+        "nlos_samples": _rms(err[ok & mask]),
+        "raw_nlos_samples": _rms((ds.uwb_range_m - truth.range_m)[mask]),
+    }
+    if record.solves is not None:
+        s = record.solves[record.solves > 0]
+        out["rwgh_solves_per_epoch"] = {
+            "mean": float(np.mean(s)) if s.size else 0.0,
+            "max": int(np.max(s)) if s.size else 0,
+            "epochs": int(s.size),
+        }
+    if record.rejected is not None:
+        out["rwgh_epochs_rejected"] = int(record.rejected.sum())
+    return out

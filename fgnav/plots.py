@@ -1,6 +1,6 @@
 """Figures of a run (matplotlib, PNG). A leaf module: nothing in the core imports it.
 
-``write_figures(out_dir, ds, results, ctx)`` writes:
+``write_figures(out_dir, ds, results, warmup_s)`` writes, when the dataset has truth:
 
 * ``errors_xyz.png``: host position error in ECEF x, y, z and its norm vs time, before
   (``ekf:none``) and after NLOS processing (thesis Figs. 7.1-7.4);
@@ -8,6 +8,8 @@
 * ``nlos_timeline.png``: true vs detected NLOS state per link;
 * ``distances.png``: distance fed to the filter vs true distance, wingmen 1, 5, 9;
 * ``trajectory.png``: the swarm's paths (top view and height).
+
+Without truth it writes ``trajectory.png`` with the host solutions of the pipelines.
 """
 
 from __future__ import annotations
@@ -38,10 +40,10 @@ def _save(fig, path: Path) -> Path:
 def _host_errors(ds, sol, t_eval):
     rows = sol.at(t_eval)
     k = np.rint(t_eval / ds.dt_imu).astype(np.int64)
-    return sol.ecef[rows] - ds.truth_ecef[0, k]
+    return sol.ecef[rows] - ds.truth.ecef_m[0, k]
 
 
-def fig_errors(ds, results, ctx, out: Path):
+def fig_errors(ds, results, warmup_s, out: Path):
     t = evaluation_times(ds, 0.0)
     by = {r.name: r for r in results if r.mode == "causal"}
     if "ekf:none" not in by:
@@ -66,8 +68,8 @@ def fig_errors(ds, results, ctx, out: Path):
     return _save(fig, out / "errors_xyz.png")
 
 
-def fig_cdf(ds, results, ctx, out: Path):
-    t = evaluation_times(ds, ctx.warmup_s)
+def fig_cdf(ds, results, warmup_s, out: Path):
+    t = evaluation_times(ds, warmup_s)
     fig, ax = plt.subplots(figsize=(8, 5))
     # One colour per pipeline (its smoothed row dashed), so no two curves share a style.
     names = list(dict.fromkeys(r.name for r in results))
@@ -82,19 +84,20 @@ def fig_cdf(ds, results, ctx, out: Path):
     ax.set_xscale("log")
     ax.set_xlabel("host 3D position error (m)")
     ax.set_ylabel("cumulative fraction")
-    ax.set_title(f"Error CDF after the {ctx.warmup_s:.0f} s warm-up")
+    ax.set_title(f"Error CDF after the {warmup_s:.0f} s warm-up")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     return _save(fig, out / "error_cdf.png")
 
 
-def fig_nlos_timeline(ds, results, ctx, out: Path):
-    rec = ctx.nlos_records.get("detect") or next(iter(ctx.nlos_records.values()), None)
+def fig_nlos_timeline(ds, results, warmup_s, out: Path):
+    recs = _records(results)
+    rec = recs.get("detect") or next(iter(recs.values()), None)
     fig, ax = plt.subplots(figsize=(11, 0.45 * ds.n_wingmen + 1.5))
-    t = ds.t_uwb
+    t = ds.t_uwb_s
     for w in range(ds.n_wingmen):
         y = w + 1
-        ax.fill_between(t, y - 0.4, y, where=ds.uwb_nlos[w], color="tab:red", step="post",
+        ax.fill_between(t, y - 0.4, y, where=ds.truth.uwb_nlos[w], color="tab:red", step="post",
                         lw=0, label="true NLOS" if w == 0 else None)
         if rec is not None:
             ax.fill_between(t, y, y + 0.4, where=rec.flags[w], color="tab:blue", step="post",
@@ -107,8 +110,8 @@ def fig_nlos_timeline(ds, results, ctx, out: Path):
     return _save(fig, out / "nlos_timeline.png")
 
 
-def fig_distances(ds, results, ctx, out: Path):
-    recs = {k: v for k, v in ctx.nlos_records.items()}
+def fig_distances(ds, results, warmup_s, out: Path):
+    recs = _records(results)
     if not recs:
         return None
     links = [w for w in (0, 4, 8) if w < ds.n_wingmen]
@@ -116,15 +119,15 @@ def fig_distances(ds, results, ctx, out: Path):
     axes = np.atleast_1d(axes)
     # Show a window around the first NLOS event of each link, where the processing matters.
     for ax, w in zip(axes, links, strict=True):
-        on = np.flatnonzero(ds.uwb_nlos[w])
-        c = on[0] if on.size else ds.t_uwb.size // 2
-        sl = slice(max(0, c - 100), min(ds.t_uwb.size, c + 200))
-        t = ds.t_uwb[sl]
-        ax.plot(t, ds.uwb_range[w, sl], color="0.6", lw=0.8, label="measured (raw)")
+        on = np.flatnonzero(ds.truth.uwb_nlos[w])
+        c = on[0] if on.size else ds.t_uwb_s.size // 2
+        sl = slice(max(0, c - 100), min(ds.t_uwb_s.size, c + 200))
+        t = ds.t_uwb_s[sl]
+        ax.plot(t, ds.uwb_range_m[w, sl], color="0.6", lw=0.8, label="measured (raw)")
         for (name, rec), color in zip(recs.items(), ("tab:blue", "tab:green", "tab:orange"),
                                       strict=False):
             ax.plot(t, rec.ranges_used[w, sl], color=color, lw=1.0, label=f"fed to filter: {name}")
-        ax.plot(t, ds.truth_range[w, sl], "k--", lw=1.0, label="true distance")
+        ax.plot(t, ds.truth.range_m[w, sl], "k--", lw=1.0, label="true distance")
         ax.set_ylabel(f"wingman {w + 1} (m)")
         ax.set_xlabel("time (s)")
         ax.grid(alpha=0.3)
@@ -133,13 +136,38 @@ def fig_distances(ds, results, ctx, out: Path):
     return _save(fig, out / "distances.png")
 
 
-def fig_trajectory(ds, results, ctx, out: Path):
-    enu = geodesy.ecef_to_enu(ds.truth_ecef[:, ::100], ds.origin_lla)
+def _records(results) -> dict:
+    """NLOS-processing records of the results, by handling name, in run order."""
+    return {r.nlos: r.record for r in results if r.record is not None}
+
+
+def fig_solutions(ds, results, warmup_s, out: Path):
+    """Without truth: every pipeline's host solution, top view and height."""
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.2, 1]})
+    for r in results:
+        enu = geodesy.ecef_to_enu(r.host.ecef, ds.origin_lla)
+        label = r.name + (f" ({r.mode})" if r.mode != "causal" else "")
+        a1.plot(enu[:, 0], enu[:, 1], lw=0.8, label=label)
+        a2.plot(r.host.t, enu[:, 2], lw=0.8, label=label)
+    a1.set_aspect("equal")
+    a1.set_xlabel("East (m)")
+    a1.set_ylabel("North (m)")
+    a1.set_title("Host solutions (no truth given)")
+    a2.set_xlabel("time (s)")
+    a2.set_ylabel("Up above the origin (m)")
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+    a1.legend(fontsize=7)
+    return _save(fig, out / "trajectory.png")
+
+
+def fig_trajectory(ds, results, warmup_s, out: Path):
+    enu = geodesy.ecef_to_enu(ds.truth.ecef_m[:, ::100], ds.origin_lla)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.2, 1]})
     for u in range(ds.n_uavs):
         kw = dict(lw=1.4, color="k", label="host") if u == 0 else dict(lw=0.5, alpha=0.6)
         a1.plot(enu[u, :, 0], enu[u, :, 1], **kw)
-        a2.plot(ds.t_imu[::100], enu[u, :, 2], **kw)
+        a2.plot(ds.t_imu_s[::100], enu[u, :, 2], **kw)
     a1.set_aspect("equal")
     a1.set_xlabel("East (m)")
     a1.set_ylabel("North (m)")
@@ -153,13 +181,15 @@ def fig_trajectory(ds, results, ctx, out: Path):
     return _save(fig, out / "trajectory.png")
 
 
-def write_figures(out_dir, ds, results, ctx) -> list[Path]:
+def write_figures(out_dir, ds, results, warmup_s: float) -> list[Path]:
     """Write every figure of the run into ``out_dir``; returns the paths written."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for f in (fig_errors, fig_cdf, fig_nlos_timeline, fig_distances, fig_trajectory):
-        p = f(ds, results, ctx, out)
+    figs = ((fig_errors, fig_cdf, fig_nlos_timeline, fig_distances, fig_trajectory)
+            if ds.truth is not None else (fig_solutions,))
+    for f in figs:
+        p = f(ds, results, warmup_s, out)
         if p is not None:
             paths.append(p)
     return paths

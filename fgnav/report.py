@@ -12,7 +12,7 @@ from pathlib import Path
 from fgnav.atomic import atomic_write
 
 __all__ = ["write_atomic", "thesis_tables", "format_pipeline_table", "format_thesis_table",
-           "format_uav_table", "write_report"]
+           "format_uav_table", "write_report", "render_markdown", "thesis_style_tables"]
 
 
 def write_atomic(path: Path, text: str) -> Path:
@@ -79,7 +79,15 @@ def format_pipeline_table(rows: list[dict]) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        if r.get("status") == "failed":
+            lines.append(f"| {r['name']} | FAILED: {r['error']} |" + " |" * 9)
+            continue
         h = r["host"]
+        if "rmse_ecef_m" not in h:  # no truth: the solution's own claims
+            lines.append(f"| {r['name']} | {r['mode']} | not scored (no truth); claimed 3D"
+                         f" 1-sigma mean {_f(h['pos_sd_3d_m_mean'])} m |" + " |" * 8
+                         + f" {_f(r['runtime_s'], 1)} |")
+            continue
         e, n = h["rmse_ecef_m"], h["rmse_enu_m"]
         lines.append(
             f"| {r['name']}{' (bound)' if r.get('reads_truth') else ''} | {r['mode']} |"
@@ -93,6 +101,7 @@ def format_pipeline_table(rows: list[dict]) -> str:
 def format_uav_table(rows: list[dict]) -> str:
     """Markdown table of every UAV's 3D RMSE for the pipelines that estimate the wingmen
     themselves (joint swarm graphs), beside the wingmen's own EKFs; "" when there is none."""
+    rows = [r for r in rows if r.get("status") != "failed" and "rmse_3d_m" in r["host"]]
     joint = [r for r in rows if r.get("uavs") and r["estimator"].startswith("swarm-")]
     own = next((r for r in rows if r.get("uavs") and r["estimator"] == "ekf"), None)
     if not joint:
@@ -148,3 +157,78 @@ def write_report(out_dir: Path, report: dict, markdown: str) -> tuple[Path, Path
     write_atomic(pj, text + "\n")
     write_atomic(pm, markdown)
     return pj, pm
+
+
+def thesis_style_tables(report: dict) -> list[str]:
+    """Tables 7.x (ekf:none -> ekf:detect) and 8.x (ekf:none -> ekf:irwgh) when both ran."""
+    if report.get("scenario") is None or not report.get("truth", True):
+        return []
+    rows = {p["name"]: p for p in report["pipelines"]
+            if p.get("status") != "failed" and p["mode"] == "causal"}
+    n_sat = report["scenario"]["gnss"]["host_visible"]
+    out = []
+    for method in ("detect", "irwgh"):
+        a, b = rows.get("ekf:none"), rows.get(f"ekf:{method}")
+        if a and b:
+            out.append(format_thesis_table(a["host"], b["host"], method, n_sat, "ekf:none",
+                                           f"ekf:{method}"))
+    return out
+
+
+def render_markdown(report: dict, dataset_summary: str) -> str:
+    title = (f"# fgnav run: {report['scenario']['name']} (seed {report['seed']})"
+             if report.get("scenario") else "# fgnav run: recorded dataset")
+    lines = [
+        title,
+        "",
+        "```",
+        dataset_summary,
+        "```",
+        "",
+        f"Host position errors at the GNSS epochs after a {report['warmup_s']:.0f} s warm-up;"
+        " x/y/z are ECEF axes (the thesis' axes), E/N/U the local level at the origin."
+        " NEES: mean position NEES (3 DoF, consistent = 3). Pipelines marked (bound) read the"
+        " true NLOS mask." if report.get("truth", True) else
+        "Host position errors: no truth was given, so the solutions are not scored; the"
+        " table gives each solution's epochs and the position 1-sigma it claims.",
+        "",
+    ]
+    for t in thesis_style_tables(report):
+        lines += [t, ""]
+    lines += ["## All pipelines", "", format_pipeline_table(report["pipelines"]), ""]
+    uav_table = format_uav_table(report["pipelines"])
+    if uav_table:
+        lines += ["## Every UAV (joint swarm graphs)", "",
+                  "3D RMSE (m) of each UAV's own solution, same epochs as above.", "",
+                  uav_table, ""]
+    if "exponent_sweep" in report:
+        thesis = thesis_tables()["table_6_1"]
+        ref = dict(zip(thesis["exponent"], thesis["rmse_m"], strict=True))
+        lines += ["## Improved RWGH weight exponent (thesis Table 6.1)", "",
+                  "| exponent p | host 3D RMSE (m) | thesis RMSE (m) |", "|---|---|---|"]
+        for r in report["exponent_sweep"]:
+            th = ref.get(r["exponent"])
+            lines.append(f"| {r['exponent']} | {r['rmse_3d_m']:.4f} |"
+                         f" {'-' if th is None else f'{th:.2f}'} |")
+        lines += ["", "The thesis does not say which RMSE its Table 6.1 is (3D or one axis);"
+                  " ours is the host's 3D RMSE.", ""]
+    det = [(p["name"], p["nlos_detection"]) for p in report["pipelines"] if "nlos_detection" in p]
+    if det:
+        lines += ["## NLOS detection (per sample, against the true mask)", "",
+                  "| pipeline | precision | recall | mean delay (s) | missed events |",
+                  "|---|---|---|---|---|"]
+        for name, d in det:
+            lines.append(f"| {name} | {d['precision']:.3f} | {d['recall']:.3f} |"
+                         f" {d['mean_delay_s']:.2f} | {d['missed_events']}/{d['n_events']} |")
+        lines += ["", "Distances fed to the filter, RMSE against the TRUE distance (m):", "",
+                  "| pipeline | wingman 1 | wingman 5 | wingman 9 | all | NLOS samples |",
+                  "|---|---|---|---|---|---|"]
+        for p in report["pipelines"]:
+            d = p.get("distance_rmse_m")
+            if d:
+                w = d["thesis_wingmen_1_5_9"]
+                f = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+                lines.append(f"| {p['name']} | {f(w.get('1'))} | {f(w.get('5'))} |"
+                             f" {f(w.get('9'))} | {f(d['all'])} | {f(d['nlos_samples'])} |")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,9 +1,11 @@
 """Validated scenario configuration: TOML files, ``--set`` overrides, frozen dataclasses.
 
-A scenario file is TOML with the sections below (every key optional; defaults are the thesis'
-sec. 7.1 setup). Units are in the key names and converted to SI once, in the properties of the
-dataclasses (``*_deg`` -> rad etc.). Unknown keys, wrong types and impossible values raise
-:class:`ScenarioError` naming the key and the reason; the CLI turns it into exit status 2.
+A scenario file is TOML: the simulator's sections below and the estimators' sections
+``[ekf]``, ``[nlos]``, ``[graph]`` (:mod:`fgnav.config`); every key is optional, defaults are
+the thesis' sec. 7.1 setup. Units are in the key names and converted to SI once, in the
+properties of the dataclasses (``*_deg`` -> rad etc.). Unknown keys, wrong types and
+impossible values raise :class:`ScenarioError` naming the key and the reason; the CLI turns it
+into exit status 2.
 
 Range-valued keys (``uwb.nlos_links``, ``uwb.nlos_error_m``, ...) accept either one number or an
 inclusive ``[min, max]`` pair and are stored as a ``(min, max)`` tuple.
@@ -11,16 +13,26 @@ inclusive ``[min, max]`` pair and are stored as a ``(min, max)`` tuple.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import re
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import tomli_w
 
+from fgnav.config import (
+    ESTIMATOR_SECTIONS,
+    EkfConfig,
+    EstimatorConfig,
+    GraphSection,
+    NlosConfig,
+    ScenarioError,
+    build_section,
+    section_to_dict,
+)
+from fgnav.config import config_field as _f
 from fgnav.constants import DEG, DEG_PER_H, DEG_PER_RT_H, G0_M_PER_S2, MPS_PER_RT_H
 
 __all__ = [
@@ -36,79 +48,6 @@ __all__ = [
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 """Scenario files shipped with the package (``fgnav/scenarios/*.toml``)."""
-
-
-class ScenarioError(ValueError):
-    """A scenario key is unknown, has the wrong type or an impossible value."""
-
-    def __init__(self, key: str, reason: str):
-        self.key = key
-        self.reason = reason
-        super().__init__(f"scenario key '{key}': {reason}")
-
-
-# ---- field helpers ---------------------------------------------------------------------------
-
-
-def _f(default, doc: str, *, lo=None, hi=None, lo_open=False, kind=None, choices=None):
-    """A dataclass field with its documentation and validity range in the metadata."""
-    meta = {"doc": doc, "lo": lo, "hi": hi, "lo_open": lo_open, "kind": kind, "choices": choices}
-    if isinstance(default, list):
-        return field(default_factory=lambda: tuple(default), metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-def _check_number(key, value, meta, want_int):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(key, f"expected a number, got {type(value).__name__} {value!r}")
-    if want_int and not (isinstance(value, int) or float(value).is_integer()):
-        raise ScenarioError(key, f"expected an integer, got {value!r}")
-    if not math.isfinite(value):
-        raise ScenarioError(key, f"must be finite, got {value!r}")
-    lo, hi = meta["lo"], meta["hi"]
-    if lo is not None and (value <= lo if meta["lo_open"] else value < lo):
-        rel = ">" if meta["lo_open"] else ">="
-        raise ScenarioError(key, f"must be {rel} {lo}, got {value!r}")
-    if hi is not None and value > hi:
-        raise ScenarioError(key, f"must be <= {hi}, got {value!r}")
-    return int(value) if want_int else float(value)
-
-
-def _coerce(key: str, value: Any, f: dataclasses.Field):
-    meta = f.metadata
-    kind = meta.get("kind")
-    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-    if kind in ("range", "int_range"):
-        want_int = kind == "int_range"
-        if isinstance(value, (list, tuple)):
-            if len(value) != 2:
-                raise ScenarioError(key, f"expected a number or [min, max], got {value!r}")
-            lo_v = _check_number(key, value[0], meta, want_int)
-            hi_v = _check_number(key, value[1], meta, want_int)
-            if lo_v > hi_v:
-                raise ScenarioError(key, f"min {lo_v} is larger than max {hi_v}")
-            return (lo_v, hi_v)
-        v = _check_number(key, value, meta, want_int)
-        return (v, v)
-    if kind == "vec3":
-        if not isinstance(value, (list, tuple)) or len(value) != 3:
-            raise ScenarioError(key, f"expected a list of 3 numbers, got {value!r}")
-        return tuple(_check_number(key, v, meta, False) for v in value)
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise ScenarioError(key, f"expected true or false, got {value!r}")
-        return value
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise ScenarioError(key, f"expected a string, got {value!r}")
-        if meta.get("choices") and value not in meta["choices"]:
-            raise ScenarioError(key, f"must be one of {list(meta['choices'])}, got {value!r}")
-        return value
-    if isinstance(default, int):
-        return _check_number(key, value, meta, True)
-    if isinstance(default, float):
-        return _check_number(key, value, meta, False)
-    raise AssertionError(f"unsupported field type for {key}")  # pragma: no cover
 
 
 # ---- sections --------------------------------------------------------------------------------
@@ -176,7 +115,7 @@ class SwarmConfig:
 
 @dataclass(frozen=True)
 class ImuConfig:
-    """Strapdown IMU error model (thesis Table 4.1; DESIGN.md item 3)."""
+    """Strapdown IMU error model (thesis Table 4.1, units made explicit)."""
 
     rate_hz: float = _f(100.0, "IMU sample rate [Hz]", lo=1.0, hi=2000.0)
     gyro_bias_deg_per_h: float = _f(0.1, "gyro constant drift, 1-sigma per axis [deg/h]", lo=0.0)
@@ -307,51 +246,6 @@ class InitConfig:
 
 
 @dataclass(frozen=True)
-class NlosConfig:
-    """NLOS detector settings (fgnav.nlos.detect; thesis sec. 5.1)."""
-
-    v_max_mps: float = _f(2.0, "bound on the relative-velocity error of the range prediction"
-                          " [m/s]", lo=0.0)
-    sigma_ins_m: float = _f(0.5, "short-term error of the INS-predicted range [m]", lo=0.0)
-    std_window: int = _f(5, "samples of the standard-deviation test", lo=3, hi=100)
-    std_factor: float = _f(4.0, "std test threshold in units of sigma_LOS", lo=0.0,
-                           lo_open=True)
-    max_hold_s: float = _f(10.0, "re-baseline a link flagged NLOS longer than this [s]",
-                           lo=0.0, lo_open=True)
-    rwgh_min_subset: int = _f(4, "smallest RWGH subset (DESIGN item 6: 4 in 3D)", lo=3, hi=10)
-    rwgh_exponent: float = _f(10.0, "improved-RWGH weight exponent p (thesis: 10)", lo=0.0,
-                              lo_open=True)
-
-
-@dataclass(frozen=True)
-class GraphSection:
-    """Factor-graph settings (fgnav.graph.solver.GraphConfig)."""
-
-    keyframe_hz: float = _f(1.0, "keyframe rate [Hz] (multiple of the GNSS rate)", lo=0.0,
-                            lo_open=True)
-    kernel_width: float = _f(0.0, "robust kernel width in sigmas (0: the kernel's default)",
-                             lo=0.0)
-    fixed_lag_s: float = _f(10.0, "fixed-lag smoother lag [s]; history kept by the sliding "
-                            "window at a re-anchoring; both bridge wingman-range gaps shorter"
-                            " than it", lo=0.0, lo_open=True)
-    window_s: float = _f(30.0, "sliding-window iSAM2: period of its anchors [s]", lo=0.0,
-                         lo_open=True)
-    factorization: str = _f("CHOLESKY", "iSAM2 factorization", choices=("CHOLESKY", "QR"))
-    relinearize_skip: int = _f(10, "iSAM2 relinearizeSkip", lo=1)
-    relinearize_threshold: float = _f(
-        1.0, "iSAM2 relinearizeThreshold (0: per-variable-type thresholds); 0.1 is more exact"
-        " and ~2x slower", lo=0.0)
-    clock_model: str = _f("drift", "receiver clock model of the graphs: exact two-state"
-                          " ('drift') or the former implicit-drift one", choices=(
-                              "drift", "second-difference"))
-    clock_sd_floor_s: float = _f(1e-8, "floor of the clock second-difference sigma [s]"
-                                 " (clock_model 'second-difference' only)", lo=0.0)
-    imu_bias_model: str = _f("random-walk", "IMU biases of the graphs: CombinedImuFactor"
-                             " random walks, or ImuFactor with the accelerometer's exact"
-                             " Gauss-Markov transition", choices=("random-walk", "gauss-markov"))
-
-
-@dataclass(frozen=True)
 class Scenario:
     """A complete, validated scenario. Build with :func:`load_scenario` or
     :func:`scenario_from_dict`."""
@@ -367,12 +261,18 @@ class Scenario:
     gnss: GnssConfig = field(default_factory=GnssConfig)
     uwb: UwbConfig = field(default_factory=UwbConfig)
     init: InitConfig = field(default_factory=InitConfig)
+    ekf: EkfConfig = field(default_factory=EkfConfig)
     nlos: NlosConfig = field(default_factory=NlosConfig)
     graph: GraphSection = field(default_factory=GraphSection)
 
     @property
     def n_uavs(self) -> int:
         return 1 + self.swarm.wingmen
+
+    @property
+    def estimators(self) -> EstimatorConfig:
+        """The estimator sections (``[ekf]``, ``[nlos]``, ``[graph]``) of this scenario."""
+        return EstimatorConfig(ekf=self.ekf, nlos=self.nlos, graph=self.graph)
 
     def replace(self, **changes) -> Scenario:
         """Return a copy with top-level fields replaced (validated again)."""
@@ -392,27 +292,8 @@ def _section_classes():
         "gnss": GnssConfig,
         "uwb": UwbConfig,
         "init": InitConfig,
-        "nlos": NlosConfig,
-        "graph": GraphSection,
+        **ESTIMATOR_SECTIONS,
     }
-
-
-def _build(cls, data: dict, prefix: str):
-    if not isinstance(data, dict):
-        raise ScenarioError(prefix.rstrip("."), f"expected a table, got {data!r}")
-    known = {f.name: f for f in fields(cls)}
-    sections = _section_classes() if cls is Scenario else {}
-    kwargs = {}
-    for key, value in data.items():
-        full = prefix + key
-        if key not in known:
-            hint = ", ".join(sorted(known))
-            raise ScenarioError(full, f"unknown key (known here: {hint})")
-        if key in sections:
-            kwargs[key] = _build(sections[key], value, full + ".")
-        else:
-            kwargs[key] = _coerce(full, value, known[key])
-    return cls(**kwargs)
 
 
 def _cross_checks(s: Scenario) -> None:
@@ -446,7 +327,7 @@ def _cross_checks(s: Scenario) -> None:
 
 def scenario_from_dict(data: dict) -> Scenario:
     """Validate a nested dict (as parsed from TOML) into a :class:`Scenario`."""
-    s = _build(Scenario, data, "")
+    s = build_section(Scenario, data, "", _section_classes())
     _cross_checks(s)
     return s
 
@@ -454,15 +335,7 @@ def scenario_from_dict(data: dict) -> Scenario:
 def scenario_to_dict(s: Scenario) -> dict:
     """Nested plain dict of a scenario (ranges as lists), the inverse of
     :func:`scenario_from_dict`."""
-
-    def conv(v):
-        if dataclasses.is_dataclass(v):
-            return {f.name: conv(getattr(v, f.name)) for f in fields(v)}
-        if isinstance(v, tuple):
-            return [conv(x) for x in v]
-        return v
-
-    return conv(s)
+    return section_to_dict(s)
 
 
 def scenario_to_toml(s: Scenario) -> str:

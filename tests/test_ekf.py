@@ -41,7 +41,7 @@ NOISE_FREE = [
 def _err(sol: Solution, ds) -> np.ndarray:
     """ECEF position error (M, 3) [m] of a solution against truth at its epochs."""
     idx = np.rint(sol.t / ds.dt_imu).astype(int)
-    return sol.ecef - ds.truth_ecef[sol.uav, idx]
+    return sol.ecef - ds.truth.ecef_m[sol.uav, idx]
 
 
 def _rmse3d(sol, ds, t_min=60.0) -> float:
@@ -208,8 +208,8 @@ def test_gnss_rows_match_finite_differences_through_error_state(quick_ds):
     error state -> (lat, lon, h), v_n, clock -> ECEF chain (independent numpy models)."""
     ds = quick_ds
     e = 30
-    vis = np.isfinite(ds.gnss_pr[0, e])
-    sat_r, sat_v = ds.gnss_sat_ecef[e, vis], ds.gnss_sat_vel_ecef[e, vis]
+    vis = np.isfinite(ds.gnss_pr_m[0, e])
+    sat_r, sat_v = ds.gnss_sat_ecef_m[e, vis], ds.gnss_sat_vel_ecef_mps[e, vis]
     lla = ds.init_lla[0] + np.array([1e-6, -2e-6, 15.0])
     v_n = np.array([21.0, -13.0, 1.5])
     clk = np.array([120.0, -3.0])
@@ -256,7 +256,7 @@ def test_gnss_rows_match_finite_differences_through_error_state(quick_ds):
 def test_range_rows_match_finite_differences_through_error_state(quick_ds):
     ds = quick_ds
     lla = ds.init_lla[0]
-    r_w = ds.truth_ecef[1:, 0] + 0.7  # any wingman positions
+    r_w = ds.truth.ecef_m[1:, 0] + 0.7  # any wingman positions
     rho, H, e = ekf.range_rows(lla, r_w)
 
     def h(x):
@@ -342,9 +342,9 @@ def test_noise_free_filters_stay_on_truth():
         err = np.linalg.norm(_err(sol, ds), axis=-1)
         assert err.max() < 0.1, (sol.uav, err.max())
     tr = ekf.trace_tc(ds, 2)
-    clk_true = ds.truth_clock_bias_s[2, 0] * C_M_PER_S
+    clk_true = ds.truth.clock_bias_s[2, 0] * C_M_PER_S
     assert np.abs(tr.clock_bias_m - clk_true).max() < 0.1  # m; the true clock is constant
-    assert tr.info["n_pr"] == 8 * ds.t_gnss.size and tr.info["n_rejected"] == 0
+    assert tr.info["n_pr"] == 8 * ds.t_gnss_s.size and tr.info["n_rejected"] == 0
 
 
 # ---- tier 3: statistical consistency -----------------------------------------------------------
@@ -416,8 +416,8 @@ def test_oracle_mask_beats_raw_ranges_with_nlos(quick_ds_600):
     ds = quick_ds_600  # host on 3 satellites, NLOS episodes 40-60 m on 2-7 links
     wing = ekf.run_wingmen(ds)
     raw = ekf.run_cooperative(ds, wing)
-    oracle = ekf.run_cooperative(ds, wing, ranges=np.where(ds.uwb_nlos, np.nan, ds.uwb_range))
-    assert oracle.info["n_uwb_skipped"] == int(ds.uwb_nlos.sum())
+    oracle = ekf.run_cooperative(ds, wing, ranges=np.where(ds.truth.uwb_nlos, np.nan, ds.uwb_range_m))
+    assert oracle.info["n_uwb_skipped"] == int(ds.truth.uwb_nlos.sum())
     assert _rmse3d(oracle, ds) < 0.5 * _rmse3d(raw, ds)
     assert _rmse3d(oracle, ds) < 2.0
 
@@ -441,7 +441,7 @@ def test_gnss_outage_coasts_and_recovers():
     sd = np.sqrt(np.trace(sol.cov_ecef, axis1=1, axis2=2))
     assert sd[np.searchsorted(t, 179.9)] > 3 * sd[np.searchsorted(t, 119.9)]
     assert sd[-1] < sd[np.searchsorted(t, 179.9)]
-    assert tr.info["n_gnss_epochs"] == ds.t_gnss.size
+    assert tr.info["n_gnss_epochs"] == ds.t_gnss_s.size
 
 
 @pytest.mark.parametrize("n_sat", [1, 0])
@@ -451,7 +451,7 @@ def test_one_and_zero_host_satellites_work(n_sat):
     tc = ekf.run_tc(ds, 0)
     wing = ekf.run_wingmen(ds)
     coop = ekf.run_cooperative(ds, wing)
-    assert tc.info["n_pr"] == n_sat * ds.t_gnss.size
+    assert tc.info["n_pr"] == n_sat * ds.t_gnss_s.size
     for sol in (tc, coop):
         assert np.all(np.isfinite(sol.ecef)) and np.all(np.isfinite(sol.cov_ecef))
     # 120 s of (nearly) free inertial navigation with a 0.01 g-class accelerometer bias drifts
@@ -467,12 +467,12 @@ def test_one_and_zero_host_satellites_work(n_sat):
 def test_nan_imu_sample_raises(quick_ds):
     from dataclasses import replace
 
-    gyro = quick_ds.imu_gyro.copy()
+    gyro = quick_ds.imu_gyro_radps.copy()
     gyro[4, 777, 1] = np.nan
     ds = replace(quick_ds, imu_gyro=gyro)
     with pytest.raises(ValueError, match=r"UAV 4: IMU sample 777"):
         ekf.run_tc(ds, 4)
-    accel = quick_ds.imu_accel.copy()
+    accel = quick_ds.imu_accel_mps2.copy()
     accel[0, 5, 0] = np.inf
     with pytest.raises(ValueError, match="not finite"):
         ekf.run_tc(replace(quick_ds, imu_accel=accel), 0)
@@ -493,18 +493,18 @@ def test_range_processor_hook_and_solution_contract(quick_ds):
     sol = ekf.run_cooperative(ds, wing, range_processor=spy)
     ref = ekf.run_cooperative(ds, wing)
     np.testing.assert_array_equal(sol.ecef, ref.ecef)
-    assert [c.m for c in seen] == list(range(ds.t_uwb.size))
+    assert [c.m for c in seen] == list(range(ds.t_uwb_s.size))
     c = seen[25]
     W = ds.n_wingmen
     assert c.ranges_m.shape == (W,) and c.wing_ecef_m.shape == (W, 3)
     assert c.wing_cov_ecef_m2.shape == (W, 3, 3) and c.host_cov_ecef_pred_m2.shape == (3, 3)
-    assert c.t_s == pytest.approx(ds.t_uwb[25]) and c.host_prev_t_s == pytest.approx(ds.t_uwb[24])
+    assert c.t_s == pytest.approx(ds.t_uwb_s[25]) and c.host_prev_t_s == pytest.approx(ds.t_uwb_s[24])
     np.testing.assert_allclose(c.host_prev_ecef_m, sol.ecef[24], atol=1e-6)
     np.testing.assert_array_equal(c.wing_ecef_m, np.stack([w.ecef[25] for w in wing]))
     assert c.n_sats == 8 and np.isnan(seen[0].host_prev_t_s)
-    assert np.linalg.norm(c.host_ecef_pred_m - ds.truth_ecef[0, ds.uwb_imu_index[25]]) < 5.0
-    assert sol.t.shape == ds.t_uwb.shape and sol.mode == "causal" and sol.uav == 0
-    assert sol.info["n_uwb_used"] == ds.uwb_range.size
+    assert np.linalg.norm(c.host_ecef_pred_m - ds.truth.ecef_m[0, ds.uwb_imu_index[25]]) < 5.0
+    assert sol.t.shape == ds.t_uwb_s.shape and sol.mode == "causal" and sol.uav == 0
+    assert sol.info["n_uwb_used"] == ds.uwb_range_m.size
 
     # NaN everywhere -> exactly the TC-only host; huge extra variance -> nearly so
     def none(ctx):
@@ -562,7 +562,7 @@ def test_full_length_thesis_scenario(name):
     ds = simulate(load_scenario(name))
     wing = ekf.run_wingmen(ds)
     assert 1.5 < np.mean([_nees(w, ds) for w in wing]) < 6.0
-    oracle = ekf.run_cooperative(ds, wing, ranges=np.where(ds.uwb_nlos, np.nan, ds.uwb_range))
+    oracle = ekf.run_cooperative(ds, wing, ranges=np.where(ds.truth.uwb_nlos, np.nan, ds.uwb_range_m))
     assert 1.5 < _nees(oracle, ds) < 6.0
     assert _rmse3d(oracle, ds) < 1.0
     raw = ekf.run_cooperative(ds, wing)

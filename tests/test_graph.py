@@ -33,8 +33,8 @@ def noise_free_ds():
 
 
 def _truth_state(ds, frame, u, i):
-    C = quat_wxyz_to_dcm(ds.truth_quat_nb[u, i])
-    return frame.nav_state(ds.truth_lla[u, i], ds.truth_vel_enu[u, i], C)
+    C = quat_wxyz_to_dcm(ds.truth.quat_nb[u, i])
+    return frame.nav_state(ds.truth.lla[u, i], ds.truth.vel_enu_mps[u, i], C)
 
 
 def test_factor_residuals_vanish_at_truth(noise_free_ds):
@@ -51,22 +51,22 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
     vals.insert(K.vel_key(u, 1), st.velocity())
     vals.insert(K.pose_key(u, 0), st0.pose())
     vals.insert(K.vel_key(u, 0), st0.velocity())
-    vals.insert(K.clock_key(u, 1), float(ds.truth_clock_bias_s[u, e]))
-    vals.insert(K.clock_key(u, 0), float(ds.truth_clock_bias_s[u, e - 1]))
+    vals.insert(K.clock_key(u, 1), float(ds.truth.clock_bias_s[u, e]))
+    vals.insert(K.clock_key(u, 0), float(ds.truth.clock_bias_s[u, e - 1]))
     vals.insert(K.bias_key(u, 0), gtsam.imuBias.ConstantBias())
     vals.insert(K.bias_key(u, 1), gtsam.imuBias.ConstantBias())
-    r_rx = ds.truth_ecef[u, i]
-    v_rx = geodesy.R_en_from_lla(ds.truth_lla[u, i]) @ ds.truth_vel_enu[u, i]
+    r_rx = ds.truth.ecef_m[u, i]
+    v_rx = geodesy.R_en_from_lla(ds.truth.lla[u, i]) @ ds.truth.vel_enu_mps[u, i]
     nm = gtsam.noiseModel.Isotropic.Sigma(1, 1.0)
-    vis = np.flatnonzero(np.isfinite(ds.gnss_pr[u, e]))
+    vis = np.flatnonzero(np.isfinite(ds.gnss_pr_m[u, e]))
     assert vis.size == 8
     for si in vis:
-        sat, satv = ds.gnss_sat_ecef[e, si], ds.gnss_sat_vel_ecef[e, si]
-        pr = ds.gnss_pr[u, e, si] + model.sagnac_m(sat, r_rx)
+        sat, satv = ds.gnss_sat_ecef_m[e, si], ds.gnss_sat_vel_ecef_mps[e, si]
+        pr = ds.gnss_pr_m[u, e, si] + model.sagnac_m(sat, r_rx)
         f = gtsam.PseudorangeFactorArm(K.pose_key(u, 1), K.clock_key(u, 1), pr, sat, np.zeros(3),
                                        frame.ecef_T_nav, 0.0, nm)
         assert abs(f.unwhitenedError(vals)[0]) < 1e-4  # 0.1 mm
-        rate = ds.gnss_prr[u, e, si] + model.sagnac_rate_mps(sat, satv, r_rx, v_rx)
+        rate = ds.gnss_prr_mps[u, e, si] + model.sagnac_rate_mps(sat, satv, r_rx, v_rx)
         fd = gtsam.DopplerFactorArm(K.pose_key(u, 1), K.vel_key(u, 1), K.clock_key(u, 0),
                                     K.clock_key(u, 1), rate, -1.0, sat, satv, r_rx, np.zeros(3),
                                     frame.ecef_T_nav, np.zeros(3), 1.0, 0.0, nm)
@@ -75,7 +75,7 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
     params = model.imu_params(s, frame.n_gravity(st0.position()), frame.omega_t, 1e-6)
     pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
     for j in range(int(ds.gnss_imu_index[e - 1]), i):
-        pim.integrateMeasurement(ds.imu_accel[u, j], ds.imu_gyro[u, j], ds.dt_imu)
+        pim.integrateMeasurement(ds.imu_accel_mps2[u, j], ds.imu_gyro_radps[u, j], ds.dt_imu)
     f = gtsam.CombinedImuFactor(K.pose_key(u, 0), K.vel_key(u, 0), K.pose_key(u, 1),
                                 K.vel_key(u, 1), K.bias_key(u, 0), K.bias_key(u, 1), pim)
     err = f.unwhitenedError(vals)
@@ -83,13 +83,13 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
     assert np.all(np.abs(err[:3]) < 1e-6) and np.all(np.abs(err[3:9]) < 1e-3)
     # UWB range factor at truth.
     m = int(np.searchsorted(ds.uwb_imu_index, i))
-    pt = frame.to_t(ds.truth_ecef[3, i])
+    pt = frame.to_t(ds.truth.ecef_m[3, i])
     vals.insert(K.point_key(3, 1), pt)
-    fr = gtsam.RangeFactor3D(K.pose_key(u, 1), K.point_key(3, 1), ds.uwb_range[2, m], nm)
+    fr = gtsam.RangeFactor3D(K.pose_key(u, 1), K.point_key(3, 1), ds.uwb_range_m[2, m], nm)
     assert abs(fr.unwhitenedError(vals)[0]) < 1e-6
     # The implicit-drift clock factor b_k - 2 b_{k-1} + b_{k-2} at the true (noise-free,
     # constant-drift) clock: zero, with a sigma of 1 ps it would show any mismatch.
-    b = ds.truth_clock_bias_s[u]
+    b = ds.truth.clock_bias_s[u]
     ks = [K.clock_key(u, 10 + j) for j in range(3)]
     vals_c = gtsam.Values()
     for j, key in enumerate(ks):
@@ -104,7 +104,7 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
     # two epochs is ~0 (noise-free clock, process noise floored at 1e-30 s^2/s), and the
     # Doppler factor on the back key b - T d and the bias key is ~0 at truth.
     T = 1.0 / s.gnss.rate_hz
-    d = ds.truth_clock_drift[u]
+    d = ds.truth.clock_drift_s_per_s[u]
     M = model.clock_state_matrix(T)
     F = np.array([[1.0, T], [0.0, 1.0]])
     kc = [K.clock_key(u, 20), K.clock_back_key(u, 20), K.clock_key(u, 21),
@@ -118,8 +118,8 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
     assert ft.error(vals_t) < 1e-3
     vals.insert(K.clock_back_key(u, 1), float(b[e] - T * d[e]))
     for si in vis:
-        sat, satv = ds.gnss_sat_ecef[e, si], ds.gnss_sat_vel_ecef[e, si]
-        rate = ds.gnss_prr[u, e, si] + model.sagnac_rate_mps(sat, satv, r_rx, v_rx)
+        sat, satv = ds.gnss_sat_ecef_m[e, si], ds.gnss_sat_vel_ecef_mps[e, si]
+        rate = ds.gnss_prr_mps[u, e, si] + model.sagnac_rate_mps(sat, satv, r_rx, v_rx)
         fd = gtsam.DopplerFactorArm(K.pose_key(u, 1), K.vel_key(u, 1), K.clock_back_key(u, 1),
                                     K.clock_key(u, 1), rate, -1.0, sat, satv, r_rx, np.zeros(3),
                                     frame.ecef_T_nav, np.zeros(3), T, 0.0, nm)
@@ -236,9 +236,9 @@ def test_failure_rebuild_keeps_the_wingman_chains_anchored(solver, monkeypatch):
     points floated (1.6 m at the rebuild, 6.7 m later, measured)."""
     ds = simulate(load_scenario("quick", ["uwb.nlos_links=0"], duration_s=60.0, seed=3))
     ctx = RunContext(ds)
-    r = ds.uwb_range.copy()
-    r[0, (ds.t_uwb > 22) & (ds.t_uwb <= 25)] = np.nan
-    r[1, (ds.t_uwb > 27) & (ds.t_uwb <= 32)] = np.nan  # spans the sliding anchor at 30 s
+    r = ds.uwb_range_m.copy()
+    r[0, (ds.t_uwb_s > 22) & (ds.t_uwb_s <= 25)] = np.nan
+    r[1, (ds.t_uwb_s > 27) & (ds.t_uwb_s <= 32)] = np.nan  # spans the sliding anchor at 30 s
     cfg = GraphConfig(solver=solver, fixed_lag_s=5.0, window_s=10.0)
     ref = run_graph(ds, cfg, "host", wingmen=ctx.wingmen, ranges=r).causal[0]
     update = solver_mod._Builder._update
@@ -263,7 +263,7 @@ def test_keyframe_rate_must_fit_gnss_and_uwb(hz, quick_ds):
     ctx = RunContext(quick_ds)
     with pytest.raises(ValueError, match="keyframe_hz"):
         run_graph(quick_ds, GraphConfig(keyframe_hz=hz), "host", wingmen=ctx.wingmen,
-                  ranges=quick_ds.uwb_range)
+                  ranges=quick_ds.uwb_range_m)
 
 
 def test_gauss_markov_bias_transition_is_stationary():
@@ -304,7 +304,7 @@ def test_gauss_markov_bias_transition_is_stationary():
 def test_noise_free_graph_reproduces_truth(noise_free_ds, bias_model):
     ds = noise_free_ds
     ctx = RunContext(ds)
-    ranges = ds.uwb_range
+    ranges = ds.uwb_range_m
     out = run_graph(ds, GraphConfig(imu_bias_model=bias_model), "host", wingmen=ctx.wingmen,
                     ranges=ranges)
     for sol in (out.causal[0], out.smoothed[0]):
@@ -318,7 +318,7 @@ def test_zero_satellites_for_30s_continues():
     out = run_graph(ds, GraphConfig(), "host")
     sol = out.causal[0]
     k = np.rint(sol.t / ds.dt_imu).astype(int)
-    err = np.linalg.norm(sol.ecef - ds.truth_ecef[0, k], axis=-1)
+    err = np.linalg.norm(sol.ecef - ds.truth.ecef_m[0, k], axis=-1)
     assert np.all(np.isfinite(err))
     during = err[(sol.t >= 50) & (sol.t < 80)]
     after = err[sol.t >= 110]
@@ -335,7 +335,7 @@ def test_host_graph_agrees_with_ekf_one_wingman_los():
     wingmen = run_wingmen(ds, cfg)
     ekf = run_cooperative(ds, wingmen, cfg)
     g = get("isam2:none").run(RunContext(ds, ekf_cfg=cfg))[0].host
-    t = ds.t_gnss[ds.t_gnss >= 60]
+    t = ds.t_gnss_s[ds.t_gnss_s >= 60]
     d = np.linalg.norm(g.ecef[g.at(t)] - ekf.ecef[ekf.at(t)], axis=-1)
     e_ekf = position_metrics(ekf, ds).rmse_3d_m
     e_g = position_metrics(g, ds).rmse_3d_m
@@ -421,7 +421,7 @@ def test_gaussian_ranges_merge_into_one_factor_per_link_and_keyframe(quick_ds):
     them separate and is Gaussian)."""
     ds = quick_ds
     ctx = RunContext(ds)
-    ranges = np.where(ds.uwb_nlos, np.nan, ds.uwb_range)
+    ranges = np.where(ds.truth.uwb_nlos, np.nan, ds.uwb_range_m)
     # Relinearising every update makes iSAM2 independent of how the cost is split into
     # factors (with the default threshold its relinearisation decisions differ by ~1 cm).
     tight = dict(relinearize_threshold=0.01, relinearize_skip=1)
@@ -446,7 +446,7 @@ def test_sliding_window_isam2_follows_full_isam2(quick_ds, mode):
     until the next re-anchoring (45 s); per UAV the RMSE stays within 6 %."""
     ds = quick_ds
     ctx = RunContext(ds)
-    ranges = np.where(ds.uwb_nlos, np.nan, ds.uwb_range)
+    ranges = np.where(ds.truth.uwb_nlos, np.nan, ds.uwb_range_m)
     wingmen = ctx.wingmen if mode == "host" else None
     tight = dict(relinearize_threshold=0.01, relinearize_skip=1)
     full = run_graph(ds, GraphConfig(**tight), mode, wingmen=wingmen, ranges=ranges)
@@ -508,7 +508,7 @@ def test_reanchoring_keeps_estimate_and_covariance(mode, clock_model):
                                   clock_model=clock_model, relinearize_threshold=0.01,
                                   relinearize_skip=1, wildfire=1e-6), mode,
                   wingmen=ctx.wingmen if mode == "host" else None,
-                  ranges=ds.uwb_range)
+                  ranges=ds.uwb_range_m)
     finally:
         solver_mod._Builder._reanchor = orig
     assert len(checks) == 3

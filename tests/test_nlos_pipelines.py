@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgnav.nlos import ALPHA_TABLE_5_1, DetectorConfig, NlosDetector, alpha_for_satellites
+from fgnav.config import NlosConfig
+from fgnav.nlos import ALPHA_TABLE_5_1, NlosDetector, alpha_for_satellites
 from fgnav.pipelines import RunContext, get
 from fgnav.scenario import load_scenario
 from fgnav.sim import simulate
@@ -27,7 +28,7 @@ def test_detector_holds_through_event_and_recovers():
     true = np.zeros(t.size, dtype=bool)
     true[100:130] = True
     rng_m = 100.0 + 0.15 * rng.standard_normal(t.size) + true * rng.uniform(40, 60, t.size)
-    det = NlosDetector(1, DetectorConfig())
+    det = NlosDetector(1, NlosConfig(), sigma_uwb_m=0.15)
     flags = np.array([det.update(tk, [r], [100.0], [0.3])[0] for tk, r in zip(t, rng_m,
                                                                                strict=True)])
     np.testing.assert_array_equal(flags, true)
@@ -37,7 +38,7 @@ def test_detector_event_mode_constant_error_is_held():
     t = np.arange(0, 20, 0.1)
     true = (t >= 5) & (t < 9)
     meas = 80.0 + np.where(true, 45.0, 0.0)
-    det = NlosDetector(1, DetectorConfig())
+    det = NlosDetector(1, NlosConfig(), sigma_uwb_m=0.15)
     flags = np.array([det.update(tk, [r], [80.0])[0] for tk, r in zip(t, meas, strict=True)])
     np.testing.assert_array_equal(flags, true)
 

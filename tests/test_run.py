@@ -7,7 +7,7 @@ import json
 import pytest
 
 from fgnav.cli import main
-from fgnav.dataset import save_dataset
+from fgnav.measurements import save_dataset
 
 
 @pytest.fixture(scope="module")

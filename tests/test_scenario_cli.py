@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fgnav.cli import main
-from fgnav.dataset import DatasetError, load_dataset, save_dataset
+from fgnav.measurements import DataError, load_dataset, save_dataset
 from fgnav.scenario import (
     SCENARIO_DIR,
     ScenarioError,
@@ -145,14 +145,14 @@ def test_dataset_loader_checks_shapes(tmp_path, quick_ds):
     arrays["uwb_range"] = arrays["uwb_range"][:, :-1]
     bad = tmp_path / "bad.npz"
     np.savez(bad, **arrays)
-    with pytest.raises(DatasetError, match="uwb_range"):
+    with pytest.raises(DataError, match="uwb_range"):
         load_dataset(bad)
     del arrays["uwb_range"]
     np.savez(bad, **arrays)
-    with pytest.raises(DatasetError, match="missing array 'uwb_range'"):
+    with pytest.raises(DataError, match="missing array 'uwb_range'"):
         load_dataset(bad)
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    with pytest.raises(DatasetError):
+    with pytest.raises(DataError):
         load_dataset(tmp_path / "junk.npz")
 
 
@@ -163,7 +163,7 @@ def test_scenario_files_are_in_the_package():
 def test_dataset_doc_lists_every_array():
     from pathlib import Path
 
-    from fgnav.dataset import ARRAYS
+    from fgnav.measurements import ARRAYS
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "dataset.md").read_text()
     for name, (shape, _) in ARRAYS.items():

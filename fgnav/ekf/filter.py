@@ -12,7 +12,7 @@ Pipelines
 * :func:`run_cooperative` -- the host's TC filter plus, at every UWB epoch, the
   distance-difference update of thesis secs. 4.1-4.3 with the wingmen's solutions.
 
-Every pipeline returns a :class:`fgnav.solution.Solution` at the UWB epochs ``ds.t_uwb`` (the
+Every pipeline returns a :class:`fgnav.solution.Solution` at the UWB epochs ``ds.t_uwb_s`` (the
 state *after* any update at that time), ``mode = "causal"``: the estimate at t_m uses data up to
 t_m only (the wingman solutions the host uses at t_m are themselves causal).
 
@@ -22,8 +22,8 @@ When a GNSS epoch and a UWB epoch fall on the same IMU sample (every 10th UWB ep
 10 Hz) the GNSS update is applied first, then the UWB update, each linearised at the state left
 by the previous one. The range processor therefore sees the post-GNSS, pre-UWB host state.
 
-Estimators never read truth: only ``imu_*``, ``t_*``, ``gnss_sat_*``, ``gnss_pr``, ``gnss_prr``,
-``uwb_range``, ``init_*`` and the scenario's sensor specs are used.
+Estimators never read truth: only ``imu_*``, ``t_*``, ``gnss_sat_*``, ``gnss_pr_m``,
+``gnss_prr_mps``, ``uwb_range_m``, ``init_*`` and the sensor description ``ds.spec`` are used.
 """
 
 from __future__ import annotations
@@ -38,10 +38,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fgnav import geodesy
+from fgnav.config import EkfConfig
 from fgnav.constants import C_M_PER_S
-from fgnav.dataset import Dataset
 from fgnav.ekf import kernels as _k
 from fgnav.ekf import model as _m
+from fgnav.measurements import Dataset
 from fgnav.rotations import quat_wxyz_to_dcm
 from fgnav.solution import Solution
 
@@ -60,60 +61,13 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class EkfConfig:
-    """Settings of the thesis-baseline EKF (everything else comes from the scenario).
-
-    Attributes
-    ----------
-    cov_rate_hz : float or None
-        Covariance propagation rate [Hz]; None: the IMU rate. ``imu.rate_hz / cov_rate_hz``
-        must be an integer; a covariance interval is also cut at every UWB and GNSS epoch (P is
-        needed there), so rates below the UWB rate act as the UWB rate.
-    inflate_wingman_cov : bool
-        Add ``e_i^T P_i e_i`` (wingman position covariance along the line of sight) to the UWB
-        range variance (thesis sec. 4.3); False for the ablation.
-    uwb_sigma_m : float or None
-        UWB LOS range noise 1-sigma [m]; None: ``scenario.uwb.sigma_m``.
-    use_prr : bool
-        Use pseudorange rates (thesis: pseudorange and pseudorange-rate differences).
-    wingman_error_tau_s : float
-        Correlation time [s] of a wingman's position error as the host models it (only with
-        ``inflate_wingman_cov``). ``0``: white, i.e. exactly the thesis' ``R_i = sigma^2 +
-        e_i^T P_i e_i`` at every epoch. ``> 0`` (``inf`` allowed): each wingman's position
-        error is a Schmidt-Kalman *consider* state (3 per wingman, not estimated) with covariance
-        P_i and this correlation time, so the host accounts for re-using the same slowly varying
-        wingman errors at 10 Hz (:func:`fgnav.ekf.kernels.consider_transition`); the innovation
-        variance still holds the thesis' ``sigma^2 + e_i^T P_i e_i`` plus the host-wingman
-        cross terms. Default 60 s: the TC position error of the thesis sensors decorrelates
-        over ~50-60 s (autocorrelation 0.85 at 10 s, 0.58 at 30 s, 0.29 at 60 s); the host NEES
-        is insensitive to the value between 10 s and inf (5.9-6.1 on one 600 s run), while the
-        white model (0) is overconfident by a factor 10-40 in NEES with the same RMSE.
-    """
-
-    cov_rate_hz: float | None = None
-    inflate_wingman_cov: bool = True
-    uwb_sigma_m: float | None = None
-    use_prr: bool = True
-    wingman_error_tau_s: float = 60.0
-
-    def __post_init__(self):
-        if not self.wingman_error_tau_s >= 0.0:
-            raise ValueError(
-                f"EkfConfig.wingman_error_tau_s must be >= 0 (inf allowed), got"
-                f" {self.wingman_error_tau_s}"
-            )
-        if self.uwb_sigma_m is not None and not self.uwb_sigma_m >= 0.0:
-            raise ValueError(f"EkfConfig.uwb_sigma_m must be >= 0, got {self.uwb_sigma_m}")
-
-
-@dataclass(frozen=True)
 class FilterTrace:
     """Full filter output at the UWB epochs (for diagnostics; pipelines return a Solution).
 
     Attributes
     ----------
     t : ndarray, shape (M,)
-        Epoch times [s] (``ds.t_uwb``).
+        Epoch times [s] (``ds.t_uwb_s``).
     lla : ndarray, shape (M, 3)
         Position (lat [rad], lon [rad], h [m]).
     vel_enu : ndarray, shape (M, 3)
@@ -182,7 +136,7 @@ class UwbEpoch:
     Attributes
     ----------
     m : int
-        UWB epoch index (into ``ds.t_uwb``).
+        UWB epoch index (into ``ds.t_uwb_s``).
     t_s : float
         Epoch time [s].
     ranges_m : ndarray, shape (W,)
@@ -266,8 +220,8 @@ class _Run:
 
 
 def _cov_steps(ds: Dataset, cfg: EkfConfig) -> int:
-    rate = ds.scenario.imu.rate_hz
-    if cfg.cov_rate_hz is None:
+    rate = ds.spec.imu_rate_hz
+    if cfg.cov_rate_hz == 0.0:
         return 1
     if not (cfg.cov_rate_hz > 0 and cfg.cov_rate_hz <= rate):
         raise ValueError(
@@ -282,16 +236,16 @@ def _cov_steps(ds: Dataset, cfg: EkfConfig) -> int:
 
 
 def _setup(ds: Dataset, uav: int, cfg: EkfConfig) -> _Run:
-    s = ds.scenario
+    spec = ds.spec
     if not 0 <= uav < ds.n_uavs:
         raise ValueError(f"uav must be in 0..{ds.n_uavs - 1}, got {uav}")
-    gyro = np.ascontiguousarray(ds.imu_gyro[uav], dtype=float)
-    accel = np.ascontiguousarray(ds.imu_accel[uav], dtype=float)
+    gyro = np.ascontiguousarray(ds.imu_gyro_radps[uav], dtype=float)
+    accel = np.ascontiguousarray(ds.imu_accel_mps2[uav], dtype=float)
     bad = ~(np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1))
     if bad.any():
         k = int(np.argmax(bad))
         raise ValueError(
-            f"UAV {uav}: IMU sample {k} (t = {ds.t_imu[k]:.3f} s) is not finite (NaN or inf);"
+            f"UAV {uav}: IMU sample {k} (t = {ds.t_imu_s[k]:.3f} s) is not finite (NaN or inf);"
             f" {int(bad.sum())} bad samples in total. The EKF cannot mechanize them: repair or"
             " cut the IMU data first."
         )
@@ -299,18 +253,18 @@ def _setup(ds: Dataset, uav: int, cfg: EkfConfig) -> _Run:
     prm = np.zeros(_k.N_PRM)
     prm[_k.PRM_DT] = dt
     prm[_k.PRM_NCOV] = _cov_steps(ds, cfg)
-    prm[_k.PRM_INV_TAU_G] = 1.0 / s.imu.gyro_markov_tau_s
-    prm[_k.PRM_INV_TAU_A] = 1.0 / s.imu.accel_markov_tau_s
-    prm[_k.PRM_DECAY_G] = math.exp(-dt / s.imu.gyro_markov_tau_s)
-    prm[_k.PRM_DECAY_A] = math.exp(-dt / s.imu.accel_markov_tau_s)
-    prm[_k.PRM_VAR_PR] = s.gnss.pr_sigma_m**2
-    prm[_k.PRM_VAR_PRR] = s.gnss.prr_sigma_mps**2
+    prm[_k.PRM_INV_TAU_G] = 1.0 / spec.imu_gyro_markov_tau_s
+    prm[_k.PRM_INV_TAU_A] = 1.0 / spec.imu_accel_markov_tau_s
+    prm[_k.PRM_DECAY_G] = math.exp(-dt / spec.imu_gyro_markov_tau_s)
+    prm[_k.PRM_DECAY_A] = math.exp(-dt / spec.imu_accel_markov_tau_s)
+    prm[_k.PRM_VAR_PR] = spec.gnss_pr_sd_m**2
+    prm[_k.PRM_VAR_PRR] = spec.gnss_prr_sd_mps**2
     prm[_k.PRM_USE_PRR] = 1.0 if cfg.use_prr else 0.0
-    sig_uwb = s.uwb.sigma_m if cfg.uwb_sigma_m is None else float(cfg.uwb_sigma_m)
+    sig_uwb = spec.uwb_range_sd_m if cfg.uwb_sigma_m == 0.0 else float(cfg.uwb_sigma_m)
     prm[_k.PRM_VAR_UWB] = sig_uwb**2
     prm[_k.PRM_INFLATE] = 1.0 if cfg.inflate_wingman_cov else 0.0
     lla0 = np.array(ds.init_lla[uav], dtype=float)
-    M = ds.t_uwb.size
+    M = ds.t_uwb_s.size
     out = (
         np.empty((M, 3)),  # lla
         np.empty((M, 3)),  # v
@@ -322,23 +276,23 @@ def _setup(ds: Dataset, uav: int, cfg: EkfConfig) -> _Run:
     )
     return _Run(
         lla=lla0,
-        v_n=np.array(ds.init_vel_enu[uav], dtype=float),
+        v_n=np.array(ds.init_vel_enu_mps[uav], dtype=float),
         C_nb=np.ascontiguousarray(quat_wxyz_to_dcm(ds.init_quat_nb[uav])),
         bias=np.zeros(9),
         clk=np.array(
-            [ds.init_clock_bias_s[uav] * C_M_PER_S, ds.init_clock_drift[uav] * C_M_PER_S]
+            [ds.init_clock_bias_s[uav] * C_M_PER_S, ds.init_clock_drift_s_per_s[uav] * C_M_PER_S]
         ),
-        P=_m.initial_covariance(s, lla0),
+        P=_m.initial_covariance(spec, lla0),
         gyro=gyro,
         accel=accel,
-        q_c=_m.process_noise(s),
+        q_c=_m.process_noise(spec),
         prm=prm,
         counts=np.zeros(_k.N_CNT, dtype=np.int64),
         gnss_idx=np.ascontiguousarray(ds.gnss_imu_index, dtype=np.int64),
-        sat_e=np.ascontiguousarray(ds.gnss_sat_ecef, dtype=float),
-        sat_v=np.ascontiguousarray(ds.gnss_sat_vel_ecef, dtype=float),
-        pr=np.ascontiguousarray(ds.gnss_pr[uav], dtype=float),
-        prr=np.ascontiguousarray(ds.gnss_prr[uav], dtype=float),
+        sat_e=np.ascontiguousarray(ds.gnss_sat_ecef_m, dtype=float),
+        sat_v=np.ascontiguousarray(ds.gnss_sat_vel_ecef_mps, dtype=float),
+        pr=np.ascontiguousarray(ds.gnss_pr_m[uav], dtype=float),
+        prr=np.ascontiguousarray(ds.gnss_prr_mps[uav], dtype=float),
         out_idx=np.ascontiguousarray(ds.uwb_imu_index, dtype=np.int64),
         out=out,
     )
@@ -354,7 +308,7 @@ def _info(r: _Run, ds: Dataset, cfg: EkfConfig, runtime_s: float, kind: str) -> 
         "n_prr": int(c[_k.CNT_PRR]),
         "n_rejected": int(c[_k.CNT_REJECTED]),
         "n_cov_steps": int(c[_k.CNT_COV_STEPS]),
-        "cov_rate_hz": float(ds.scenario.imu.rate_hz / r.prm[_k.PRM_NCOV]),
+        "cov_rate_hz": float(ds.spec.imu_rate_hz / r.prm[_k.PRM_NCOV]),
         "use_prr": bool(cfg.use_prr),
         "runtime_s": float(runtime_s),
     }
@@ -372,7 +326,7 @@ def _info(r: _Run, ds: Dataset, cfg: EkfConfig, runtime_s: float, kind: str) -> 
 def _trace(r: _Run, ds: Dataset, uav: int, info: dict) -> FilterTrace:
     lla, v, C, b, clk, P_pos, P_diag = r.out
     return FilterTrace(
-        t=np.asarray(ds.t_uwb, dtype=float).copy(),
+        t=np.asarray(ds.t_uwb_s, dtype=float).copy(),
         lla=lla,
         vel_enu=v,
         C_nb=C,
@@ -407,7 +361,7 @@ def run_tc(ds: Dataset, uav: int, cfg: EkfConfig = EkfConfig()) -> Solution:
     Parameters
     ----------
     ds : Dataset
-        Only measurement, ``init_*`` and scenario-spec data are read.
+        Only measurements, ``init_*`` and ``ds.spec`` are read.
     uav : int
         UAV index (0 = host).
     cfg : EkfConfig
@@ -415,7 +369,7 @@ def run_tc(ds: Dataset, uav: int, cfg: EkfConfig = EkfConfig()) -> Solution:
     Returns
     -------
     Solution
-        At ``ds.t_uwb`` (after any GNSS update at that time), mode "causal"; ``info`` holds
+        At ``ds.t_uwb_s`` (after any GNSS update at that time), mode "causal"; ``info`` holds
         the update counters (``n_pr``, ``n_prr``, ``n_gnss_epochs``, ``n_rejected``,
         ``n_cov_steps``) and ``runtime_s``.
 
@@ -466,17 +420,17 @@ def trace_cooperative(
 ) -> FilterTrace:
     """The cooperative host filter with its full :class:`FilterTrace`; see
     :func:`run_cooperative`."""
-    W, M = ds.n_wingmen, ds.t_uwb.size
+    W, M = ds.n_wingmen, ds.t_uwb_s.size
     if len(wingmen) != W:
         raise ValueError(f"need {W} wingman solutions (UAVs 1..{W}), got {len(wingmen)}")
     for i, sol in enumerate(wingmen):
         if sol.uav != i + 1:
             raise ValueError(f"wingmen[{i}] is the solution of UAV {sol.uav}, expected {i + 1}")
-        if sol.t.shape != ds.t_uwb.shape or np.any(np.abs(sol.t - ds.t_uwb) > 1e-6):
-            raise ValueError(f"wingmen[{i}] is not sampled at ds.t_uwb (the UWB epochs)")
+        if sol.t.shape != ds.t_uwb_s.shape or np.any(np.abs(sol.t - ds.t_uwb_s) > 1e-6):
+            raise ValueError(f"wingmen[{i}] is not sampled at ds.t_uwb_s (the UWB epochs)")
         if sol.mode != "causal":
             raise ValueError(f"wingmen[{i}] is a {sol.mode!r} solution; the host needs causal ones")
-    raw = ds.uwb_range if ranges is None else np.asarray(ranges, dtype=float)
+    raw = ds.uwb_range_m if ranges is None else np.asarray(ranges, dtype=float)
     if raw.shape != (W, M):
         raise ValueError(f"ranges must have shape (W, M) = {(W, M)}, got {raw.shape}")
     proc = raw_ranges if range_processor is None else range_processor
@@ -487,7 +441,7 @@ def trace_cooperative(
     wing_cov = _readonly(np.stack([w.cov_ecef for w in wingmen], axis=1))  # (M, W, 3, 3)
     wing_v = _readonly(np.stack([w.vel_enu for w in wingmen], axis=1))  # (M, W, 3)
     raw_t = _readonly(raw.T)  # (M, W)
-    t_uwb = ds.t_uwb
+    t_uwb = ds.t_uwb_s
     tau = float(cfg.wingman_error_tau_s)
     n_c = 3 * W if (cfg.inflate_wingman_cov and tau > 0.0) else 0
     Pxc = np.zeros((_m.N_STATES, n_c))
@@ -570,7 +524,7 @@ def run_cooperative(
 ) -> Solution:
     """Cooperative host filter: TC GNSS/INS plus the distance-difference UWB update.
 
-    At each UWB epoch m (``ds.t_uwb``, on IMU samples ``ds.uwb_imu_index``), after any GNSS update
+    At each UWB epoch m (``ds.t_uwb_s``, on IMU samples ``ds.uwb_imu_index``), after any GNSS update
     at that sample, the range processor gets a :class:`UwbEpoch` and returns the ranges to use
     and extra variances; for each wingman i with a usable range (thesis secs. 4.1-4.3)::
 
@@ -589,18 +543,18 @@ def run_cooperative(
     ----------
     ds : Dataset
     wingmen : list of Solution
-        ``run_wingmen(ds, ...)``: UAVs 1..W at ``ds.t_uwb``, causal.
+        ``run_wingmen(ds, ...)``: UAVs 1..W at ``ds.t_uwb_s``, causal.
     cfg : EkfConfig
     range_processor : callable, optional
         :data:`RangeProcessor`; default :func:`raw_ranges`.
     ranges : ndarray, shape (W, M), optional
-        Replaces ``ds.uwb_range`` as the raw ranges handed to the processor (e.g. the oracle
+        Replaces ``ds.uwb_range_m`` as the raw ranges handed to the processor (e.g. the oracle
         pipeline's ranges with NaN where the true NLOS mask is set).
 
     Returns
     -------
     Solution
-        Host (uav 0) at ``ds.t_uwb``, mode "causal"; ``info`` adds ``n_uwb_used``,
+        Host (uav 0) at ``ds.t_uwb_s``, mode "causal"; ``info`` adds ``n_uwb_used``,
         ``n_uwb_skipped``, ``range_processor_s`` to the TC counters.
     """
     return trace_cooperative(ds, wingmen, cfg, range_processor, ranges=ranges).solution()

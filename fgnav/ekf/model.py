@@ -77,7 +77,7 @@ from fgnav.constants import (
     WGS84_F,
     WGS84_M,
 )
-from fgnav.scenario import Scenario
+from fgnav.measurements import SensorSpec
 
 __all__ = [
     "N_STATES",
@@ -559,7 +559,7 @@ def _range_row(r_e, J, r_wing, h):
 
 
 # ---- process noise and initial covariance (Python, run once) ---------------------------------
-def process_noise(scenario: Scenario) -> np.ndarray:
+def process_noise(spec: SensorSpec) -> np.ndarray:
     """Diagonal of the continuous process-noise PSD ``G Q_c G^T``, shape (20,).
 
     * attitude: gyro angle random walk PSD ``arw_rpsd^2`` [rad^2/s] (isotropic, so
@@ -569,43 +569,41 @@ def process_noise(scenario: Scenario) -> np.ndarray:
     * Markov states: driving PSD ``2 sigma^2 / tau`` (steady-state sd sigma);
     * clock bias / drift: ``S_f = h0/2``, ``S_g = 2 pi^2 h_-2`` times c^2 -> m^2/s, m^2/s^3.
     """
-    imu, gnss = scenario.imu, scenario.gnss
     q = np.zeros(N_STATES)
-    q[ATT] = imu.gyro_arw_rpsd**2
-    q[VEL] = imu.accel_vrw_rpsd**2
-    q[BG_MARKOV] = 2.0 * imu.gyro_markov_sd_rad_s**2 / imu.gyro_markov_tau_s
-    q[BA_MARKOV] = 2.0 * imu.accel_markov_sd_m_s2**2 / imu.accel_markov_tau_s
-    q[CLK_BIAS] = (gnss.clock_bias_rpsd * C_M_PER_S) ** 2
-    q[CLK_DRIFT] = (gnss.clock_drift_rpsd * C_M_PER_S) ** 2
+    q[ATT] = spec.imu_gyro_arw_rpsd**2
+    q[VEL] = spec.imu_accel_vrw_rpsd**2
+    q[BG_MARKOV] = 2.0 * spec.imu_gyro_markov_sd_radps**2 / spec.imu_gyro_markov_tau_s
+    q[BA_MARKOV] = 2.0 * spec.imu_accel_markov_sd_mps2**2 / spec.imu_accel_markov_tau_s
+    q[CLK_BIAS] = (spec.clock_bias_rpsd * C_M_PER_S) ** 2
+    q[CLK_DRIFT] = (spec.clock_drift_rpsd * C_M_PER_S) ** 2
     return q
 
 
-def initial_covariance(scenario: Scenario, lla0) -> np.ndarray:
+def initial_covariance(spec: SensorSpec, lla0) -> np.ndarray:
     """Initial error covariance P0, shape (20, 20), diagonal.
 
-    Position sd ``init.pos_sd_m`` per ENU axis converted to (lat, lon, h) with the radii at
-    ``lla0``; velocity ``init.vel_sd_mps``; tilt ``init.att_sd_deg``; IMU biases from the
-    IMU spec (steady-state sigmas); clock ``c * gnss.clock_bias_init_sd_s`` [m] and
-    ``c * gnss.clock_drift_init_sd`` [m/s].
+    Position sd ``spec.init_pos_sd_m`` per ENU axis converted to (lat, lon, h) with the radii
+    at ``lla0``; velocity ``spec.init_vel_sd_mps``; tilt ``spec.init_att_sd_rad``; IMU biases
+    from the IMU description (steady-state sigmas); clock ``c * spec.init_clock_bias_sd_s``
+    [m] and ``c * spec.init_clock_drift_sd_s_per_s`` [m/s].
     """
     from fgnav.geodesy import radii
 
-    ini, imu, gnss = scenario.init, scenario.imu, scenario.gnss
     lat, h = float(lla0[0]), float(lla0[2])
     R_M, R_N = radii(lat)
     sd = np.zeros(N_STATES)
-    sd[ATT] = ini.att_sd_rad
-    sd[VEL] = ini.vel_sd_mps
+    sd[ATT] = spec.init_att_sd_rad
+    sd[VEL] = spec.init_vel_sd_mps
     sd[POS] = (
-        ini.pos_sd_m / (R_M + h),
-        ini.pos_sd_m / ((R_N + h) * math.cos(lat)),
-        ini.pos_sd_m,
+        spec.init_pos_sd_m / (R_M + h),
+        spec.init_pos_sd_m / ((R_N + h) * math.cos(lat)),
+        spec.init_pos_sd_m,
     )
-    sd[BG_CONST] = imu.gyro_bias_sd_rad_s
-    sd[BG_MARKOV] = imu.gyro_markov_sd_rad_s
-    sd[BA_MARKOV] = imu.accel_markov_sd_m_s2
-    sd[CLK_BIAS] = gnss.clock_bias_init_sd_s * C_M_PER_S
-    sd[CLK_DRIFT] = gnss.clock_drift_init_sd * C_M_PER_S
+    sd[BG_CONST] = spec.imu_gyro_bias_sd_radps
+    sd[BG_MARKOV] = spec.imu_gyro_markov_sd_radps
+    sd[BA_MARKOV] = spec.imu_accel_markov_sd_mps2
+    sd[CLK_BIAS] = spec.init_clock_bias_sd_s * C_M_PER_S
+    sd[CLK_DRIFT] = spec.init_clock_drift_sd_s_per_s * C_M_PER_S
     return np.diag(sd**2)
 
 

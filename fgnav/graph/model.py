@@ -88,7 +88,7 @@ class TangentFrame:
 
     def init_state(self, ds, uav: int) -> gtsam.NavState:
         """The dataset's initial solution of ``uav`` (never truth) as a tangent NavState."""
-        return self.nav_state(ds.init_lla[uav], ds.init_vel_enu[uav],
+        return self.nav_state(ds.init_lla[uav], ds.init_vel_enu_mps[uav],
                               quat_wxyz_to_dcm(ds.init_quat_nb[uav]))
 
 

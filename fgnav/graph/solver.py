@@ -59,7 +59,7 @@ import gtsam
 import numpy as np
 
 from fgnav import geodesy
-from fgnav.dataset import Dataset
+from fgnav.measurements import Dataset
 from fgnav.graph import keys as K
 from fgnav.graph import model
 from fgnav.solution import Solution
@@ -223,7 +223,7 @@ class _Builder:
         step = imu_rate / cfg.keyframe_hz
         if abs(step - round(step)) > 1e-9:
             raise ValueError(f"IMU rate {imu_rate:g} Hz is not a multiple of keyframe_hz")
-        self.kf_idx = np.arange(0, ds.t_imu.size, int(round(step)))
+        self.kf_idx = np.arange(0, ds.t_imu_s.size, int(round(step)))
         self.kf_dt = float(round(step)) * ds.dt_imu
         gnss_at = {int(i): e for e, i in enumerate(ds.gnss_imu_index)}
         self.kf_gnss = [gnss_at.get(int(i)) for i in self.kf_idx]
@@ -383,7 +383,7 @@ class _Builder:
             try:
                 joint = self.solver.joint(keys)
             except RuntimeError as exc:
-                self.failures.append({"t_s": float(self.ds.t_imu[self.kf_idx[k]]),
+                self.failures.append({"t_s": float(self.ds.t_imu_s[self.kf_idx[k]]),
                                       "kind": "anchor marginal",
                                       "key": _key_from_message(str(exc)),
                                       "message": " ".join(str(exc).split())[:300],
@@ -413,7 +413,7 @@ class _Builder:
             try:
                 solver.update(graph, vals)
             except RuntimeError as exc:
-                self.failures.append({"t_s": float(self.ds.t_imu[self.kf_idx[k]]),
+                self.failures.append({"t_s": float(self.ds.t_imu_s[self.kf_idx[k]]),
                                       "kind": "re-anchoring", "key": _key_from_message(str(exc)),
                                       "message": " ".join(str(exc).split())[:300],
                                       "recovery": f"{factorization} failed"})
@@ -468,7 +468,7 @@ class _Builder:
         self.solver = self._new_solver("QR")
         self.factorization = "QR"
         graph = gtsam.NonlinearFactorGraph()
-        t_min = self.ds.t_imu[self.kf_idx[k]] - (self.cfg.fixed_lag_s if self.cfg.solver
+        t_min = self.ds.t_imu_s[self.kf_idx[k]] - (self.cfg.fixed_lag_s if self.cfg.solver
                                                  == "fixedlag" else np.inf)
         stamps = {}
         first = 0
@@ -478,7 +478,7 @@ class _Builder:
                 graph.add(f)
         window = [kk for kk, fl in enumerate(self.factors_by_kf)
                   if fl is not None and kk >= first
-                  and self.ds.t_imu[self.kf_idx[kk]] >= t_min - self.kf_dt]
+                  and self.ds.t_imu_s[self.kf_idx[kk]] >= t_min - self.kf_dt]
         for kk in window:
             for f, kind in self.factors_by_kf[kk]:
                 if drop_measurements and kk == k and kind in ("gnss", "uwb"):
@@ -514,7 +514,7 @@ class _Builder:
             graph, vals, kinds, pred = self._build_keyframe(k)
             stamps = {}
             if self.cfg.solver == "fixedlag":
-                tk = float(ds.t_imu[self.kf_idx[k]])
+                tk = float(ds.t_imu_s[self.kf_idx[k]])
                 for key in vals.keys():
                     stamps[key] = tk
                     self.timestamps[key] = tk
@@ -540,7 +540,7 @@ class _Builder:
                     self._read_estimates(k)
                 self.t_update[-1] += time.perf_counter() - t0
         runtime = time.perf_counter() - t_start
-        t_kf = ds.t_imu[self.kf_idx]
+        t_kf = ds.t_imu_s[self.kf_idx]
         causal = [self._solution(u, t_kf, out_pos[j], out_vel[j], out_cov[j], "causal")
                   for j, u in enumerate(self.uavs)]
         info = {
@@ -628,7 +628,7 @@ class _Builder:
         return result
 
     def _solve_keyframe(self, k, graph, vals, stamps, pred):
-        tk = float(self.ds.t_imu[self.kf_idx[k]])
+        tk = float(self.ds.t_imu_s[self.kf_idx[k]])
         try:
             self._update(graph, vals, stamps)
             jump = self._jump(k, pred)
@@ -710,7 +710,7 @@ class _Builder:
                 vals.insert(ck, float(ds.init_clock_bias_s[u]))
                 if self.drift_clock:
                     g = s.gnss
-                    b0, d0 = float(ds.init_clock_bias_s[u]), float(ds.init_clock_drift[u])
+                    b0, d0 = float(ds.init_clock_bias_s[u]), float(ds.init_clock_drift_s_per_s[u])
                     add(model.clock_gaussian_factor(
                         [ck, K.clock_back_key(u, k)], list(self.clk_M.T), [b0, d0],
                         np.diag([max(g.clock_bias_init_sd_s, 1e-12) ** 2,
@@ -727,7 +727,7 @@ class _Builder:
                 pim = (gtsam.PreintegratedImuMeasurements if self.gm_bias
                        else gtsam.PreintegratedCombinedMeasurements)(params, bias)
                 i0 = int(self.kf_idx[k - 1])
-                g, a = ds.imu_gyro[u], ds.imu_accel[u]
+                g, a = ds.imu_gyro_radps[u], ds.imu_accel_mps2[u]
                 dt = ds.dt_imu
                 track = {}
                 for i in range(i0, ik):
@@ -869,15 +869,15 @@ class _Builder:
         if e is None:
             return
         ds = self.ds
-        pr = ds.gnss_pr[u, e]
+        pr = ds.gnss_pr_m[u, e]
         vis = np.flatnonzero(np.isfinite(pr))
         if vis.size == 0:
             return
         r_rx = self.frame.to_e(st.position())
         v_rx = self.frame.R_et @ st.velocity()
-        sat = ds.gnss_sat_ecef[e]
-        satv = ds.gnss_sat_vel_ecef[e]
-        prr = ds.gnss_prr[u, e]
+        sat = ds.gnss_sat_ecef_m[e]
+        satv = ds.gnss_sat_vel_ecef_mps[e]
+        prr = ds.gnss_prr_mps[u, e]
         xk, ck = K.pose_key(u, k), K.clock_key(u, k)
         for si in vis:
             meas = float(pr[si] + model.sagnac_m(sat[si], r_rx))
@@ -1028,7 +1028,7 @@ def run_graph(ds: Dataset, cfg: GraphConfig, mode: str, *, wingmen: list[Solutio
         ``"host"``: host only, wingmen as Point3 with priors from ``wingmen`` (thesis-
         equivalent); ``"swarm"``: all UAVs jointly, pose-to-pose ranges.
     wingmen : list of Solution
-        Causal wingman solutions at ``ds.t_uwb`` (host mode).
+        Causal wingman solutions at ``ds.t_uwb_s`` (host mode).
     ranges : ndarray (W, M), optional
         Ranges to use (NaN = drop), e.g. cleaned by an NLOS method; None = no UWB.
     extra_var : ndarray (W, M), optional

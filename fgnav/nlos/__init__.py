@@ -3,7 +3,6 @@ and (improved) residual weighting RWGH (thesis ch. 6)."""
 
 from fgnav.nlos.detect import (
     ALPHA_TABLE_5_1,
-    DetectorConfig,
     NlosDetector,
     alpha_for_satellites,
     compensate,
@@ -12,7 +11,6 @@ from fgnav.nlos.trilateration import RwghResult, improved_rwgh, rwgh
 
 __all__ = [
     "ALPHA_TABLE_5_1",
-    "DetectorConfig",
     "NlosDetector",
     "RwghResult",
     "alpha_for_satellites",

@@ -1,4 +1,4 @@
-"""NLOS identification (thesis sec. 5.1, extended per DESIGN.md item 4) and compensation (5.2).
+"""NLOS identification (thesis sec. 5.1, with a hold state) and compensation (sec. 5.2).
 
 Detector, per link, causal, one UWB epoch at a time:
 
@@ -17,24 +17,23 @@ Detector, per link, causal, one UWB epoch at a time:
   smoothed by a 3-point moving average, exceeds ``std_factor * sigma_LOS`` with
   ``sigma_LOS = sqrt(sigma_UWB^2 + sd_pred^2)`` (sd_pred: the predicted range's 1-sigma, which
   covers the steps of the prediction at GNSS updates);
-* hold (DESIGN item 4): once NLOS, a link stays NLOS for as long as its residual stays above
+* hold: once NLOS, a link stays NLOS for as long as its residual stays above
   the reference (level test alone, every sample), not only at the event's edges; a link held
   longer than ``max_hold_s`` is re-baselined (its offset is taken as the new LOS level).
 * the threshold's sigma_IMU is ``max(sigma_ins_m, sd of the predicted range)``.
 
 Compensation, for flagged links: ``D_real = alpha D_INS + (1 - alpha) D_simu`` (thesis eq. in
 5.2) with ``alpha`` from Table 5.1 by the host's visible satellite count, linearly interpolated
-between the table's rows (8: 0.12, 6: 0.23, 3: 0.47, 1: 0.91) and held constant outside
-(DESIGN item 5).
+between the table's rows (8: 0.12, 6: 0.23, 3: 0.47, 1: 0.91) and held constant outside.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-__all__ = ["DetectorConfig", "NlosDetector", "alpha_for_satellites", "ALPHA_TABLE_5_1",
+from fgnav.config import NlosConfig
+
+__all__ = ["NlosDetector", "alpha_for_satellites", "ALPHA_TABLE_5_1",
            "compensate"]
 
 ALPHA_TABLE_5_1 = {8: 0.12, 6: 0.23, 3: 0.47, 1: 0.91}
@@ -45,55 +44,20 @@ def alpha_for_satellites(n_visible) -> float:
     """Compensation weight alpha for ``n_visible`` host satellites (Table 5.1, interpolated).
 
     Between the table's rows alpha is interpolated linearly in the satellite count; below 1
-    satellite (0) alpha = 0.91 and above 8 alpha = 0.12 (held constant; DESIGN item 5).
+    satellite (0) alpha = 0.91 and above 8 alpha = 0.12 (held constant).
     """
     n = np.array(sorted(ALPHA_TABLE_5_1))
     a = np.array([ALPHA_TABLE_5_1[k] for k in n])
     return float(np.interp(n_visible, n, a))
 
 
-@dataclass(frozen=True)
-class DetectorConfig:
-    """Parameters of :class:`NlosDetector` (defaults documented in the module docstring).
-
-    Attributes
-    ----------
-    v_max_mps : float
-        Bound on the relative-velocity error of the range prediction [m/s] (the thesis' v_max;
-        the prediction already removes the true relative motion).
-    sigma_uwb_m : float
-        UWB LOS noise 1-sigma [m].
-    sigma_ins_m : float
-        Short-term error of the INS-predicted range [m] (the thesis' sigma_IMU).
-    std_window : int
-        Samples of the standard-deviation test (thesis step 2).
-    std_factor : float
-        The std test fires above ``std_factor * sigma_uwb_m``.
-    ref_gain : float
-        Gain of the exponentially weighted LOS reference level (per LOS sample).
-    max_hold_s : float
-        A link flagged NLOS for longer than this [s] is re-baselined: its current residual
-        becomes the new LOS reference (recovers from a lasting prediction offset).
-    """
-
-    v_max_mps: float = 2.0
-    sigma_uwb_m: float = 0.15
-    sigma_ins_m: float = 0.5
-    std_window: int = 5
-    std_factor: float = 4.0
-    ref_gain: float = 0.2
-    max_hold_s: float = 10.0
-
-    def threshold_m(self, dT_s):
-        """Lambda = 2 v_max dT + sigma_UWB + sigma_IMU [m] (thesis sec. 5.1)."""
-        return 2.0 * self.v_max_mps * np.asarray(dT_s) + self.sigma_uwb_m + self.sigma_ins_m
-
-
 class NlosDetector:
     """Causal per-link NLOS detector; feed one UWB epoch at a time with :meth:`update`."""
 
-    def __init__(self, n_links: int, cfg: DetectorConfig = DetectorConfig()):
+    def __init__(self, n_links: int, cfg: NlosConfig, sigma_uwb_m: float):
+        """``cfg``: the ``[nlos]`` settings; ``sigma_uwb_m``: UWB LOS range 1-sigma [m]."""
         self.cfg = cfg
+        self.sigma_uwb_m = float(sigma_uwb_m)
         self.n = n_links
         self.ref = np.full(n_links, np.nan)
         self.t_los = np.full(n_links, np.nan)
@@ -138,7 +102,7 @@ class NlosDetector:
                 continue
             dT = t_s - self.t_los[i]
             sd_i = float(sd[i]) if np.isfinite(sd[i]) else 0.0
-            lam = 2.0 * cfg.v_max_mps * dT + cfg.sigma_uwb_m + max(cfg.sigma_ins_m, sd_i)
+            lam = 2.0 * cfg.v_max_mps * dT + self.sigma_uwb_m + max(cfg.sigma_ins_m, sd_i)
             level = r[i] - self.ref[i]
             nlos = bool(level > lam)
             hist = self._hist[i]
@@ -154,7 +118,7 @@ class NlosDetector:
                 # white noise / sqrt(3); rescaled so that the test compares with sigma_UWB.
                 window = np.array(hist[-(cfg.std_window - 1):] + [r[i]])
                 smooth = np.convolve(window, np.ones(3) / 3.0, mode="valid")
-                sd_los = np.hypot(cfg.sigma_uwb_m, sd_i)
+                sd_los = np.hypot(self.sigma_uwb_m, sd_i)
                 nlos = bool(np.std(smooth) * np.sqrt(3.0) > cfg.std_factor * sd_los)
             if nlos != self.state[i]:
                 hist = []  # the std test looks only at samples since the last state change

@@ -6,7 +6,7 @@ import numpy as np
 
 from fgnav import geodesy, ins
 from fgnav.constants import C_M_PER_S, DEG
-from fgnav.dataset import Dataset
+from fgnav.measurements import Dataset, SensorSpec, Truth
 from fgnav.rotations import dcm_to_quat_wxyz, exp_so3
 from fgnav.scenario import Scenario
 from fgnav.sim import sensors
@@ -150,36 +150,40 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
     # Attitude error phi (ENU tilt): C_nb_est = exp(-[phi x]) C_nb_true (fgnav.ekf convention).
     init_quat = dcm_to_quat_wxyz(exp_so3(-phi) @ C0)
 
-    return Dataset(
-        scenario=s,
-        t_imu=t_imu,
-        imu_gyro=imu_gyro,
-        imu_accel=imu_accel,
-        truth_gyro=truth_gyro,
-        truth_accel=truth_accel,
-        truth_ecef=truth_ecef,
-        truth_lla=truth_lla,
-        truth_vel_enu=truth_vel,
-        truth_quat_nb=truth_quat,
-        truth_gyro_bias=gyro_bias,
-        truth_accel_bias=accel_bias,
-        t_gnss=t_gnss,
-        gnss_sat_ecef=sat_e,
-        gnss_sat_vel_ecef=sat_v,
-        gnss_pr=pr,
-        gnss_prr=prr,
-        truth_clock_bias_s=clk_b,
-        truth_clock_drift=clk_d,
-        t_uwb=t_uwb,
-        uwb_range=uwb_range,
-        truth_range=truth_range,
-        uwb_nlos_error=nlos_err,
+    truth = Truth(
+        gyro_radps=truth_gyro,
+        accel_mps2=truth_accel,
+        ecef_m=truth_ecef,
+        lla=truth_lla,
+        vel_enu_mps=truth_vel,
+        quat_nb=truth_quat,
+        gyro_bias_radps=gyro_bias,
+        accel_bias_mps2=accel_bias,
+        clock_bias_s=clk_b,
+        clock_drift_s_per_s=clk_d,
+        range_m=truth_range,
+        uwb_nlos_error_m=nlos_err,
         uwb_nlos=nlos,
         uwb_clock_drift_ratio=k_drift,
+    )
+    return Dataset(
+        t_imu_s=t_imu,
+        imu_gyro_radps=imu_gyro,
+        imu_accel_mps2=imu_accel,
+        t_gnss_s=t_gnss,
+        gnss_sat_ecef_m=sat_e,
+        gnss_sat_vel_ecef_mps=sat_v,
+        gnss_pr_m=pr,
+        gnss_prr_mps=prr,
+        t_uwb_s=t_uwb,
+        uwb_range_m=uwb_range,
         origin_lla=np.asarray(s.origin.lla, dtype=float),
         init_lla=init_lla,
-        init_vel_enu=init_vel,
+        init_vel_enu_mps=init_vel,
         init_quat_nb=init_quat,
         init_clock_bias_s=np.zeros(U),
-        init_clock_drift=np.zeros(U),
+        init_clock_drift_s_per_s=np.zeros(U),
+        spec=SensorSpec.from_scenario(s),
+        truth=truth,
+        scenario=s,
     )

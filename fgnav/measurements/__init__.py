@@ -1,0 +1,29 @@
+"""Measurements and their contracts: the swarm dataset (``.npz``) and the real-data loaders.
+
+Everything here describes what sensors measured (and, optionally, the truth that scores it); no
+estimator, simulator or solver lives in this layer.
+"""
+
+from fgnav.measurements.dataset import (
+    FORMAT_VERSION,
+    MEASUREMENT_ARRAYS,
+    SPEC_FIELDS,
+    TRUTH_ARRAYS,
+    Dataset,
+    SensorSpec,
+    Truth,
+)
+from fgnav.measurements.npzfile import convert_v1, load_dataset, save_dataset
+
+__all__ = [
+    "FORMAT_VERSION",
+    "MEASUREMENT_ARRAYS",
+    "SPEC_FIELDS",
+    "TRUTH_ARRAYS",
+    "Dataset",
+    "SensorSpec",
+    "Truth",
+    "convert_v1",
+    "load_dataset",
+    "save_dataset",
+]
