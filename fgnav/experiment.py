@@ -140,7 +140,7 @@ def build_report(ds: Dataset, results: list[PipelineResult], ctx: RunContext, *,
         "scenario": scenario_to_dict(s) if s is not None else None,
         "estimators": dataclasses.asdict(ctx.config),
         "seed": s.seed if s is not None else None,
-        "duration_s": float(ds.t_imu_s[-1] - ds.t_imu_s[0] + ds.dt_imu),
+        "duration_s": float(ds.t_imu_s[-1] - ds.t_imu_s[0]),
         "warmup_s": warmup_s,
         "truth": truth,
         "evaluation": ("host position at the GNSS epochs after the warm-up; ENU axes at the"

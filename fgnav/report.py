@@ -101,7 +101,8 @@ def format_pipeline_table(rows: list[dict]) -> str:
 def format_uav_table(rows: list[dict]) -> str:
     """Markdown table of every UAV's 3D RMSE for the pipelines that estimate the wingmen
     themselves (joint swarm graphs), beside the wingmen's own EKFs; "" when there is none."""
-    rows = [r for r in rows if r.get("status") != "failed" and "rmse_3d_m" in r["host"]]
+    rows = [r for r in rows if r.get("status") != "failed"
+            and all("rmse_3d_m" in u for u in r.get("uavs") or [])]
     joint = [r for r in rows if r.get("uavs") and r["estimator"].startswith("swarm-")]
     own = next((r for r in rows if r.get("uavs") and r["estimator"] == "ekf"), None)
     if not joint:

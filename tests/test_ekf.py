@@ -464,18 +464,20 @@ def test_one_and_zero_host_satellites_work(n_sat):
     assert _rmse3d(coop, ds, t_min=30.0) < 2.0  # the UWB ranges to 9 wingmen hold the host
 
 
-def test_nan_imu_sample_raises(quick_ds):
+def test_nan_imu_sample_is_refused_by_the_dataset(quick_ds):
     from dataclasses import replace
+
+    from fgnav.errors import DataError
 
     gyro = quick_ds.imu_gyro_radps.copy()
     gyro[4, 777, 1] = np.nan
-    ds = replace(quick_ds, imu_gyro=gyro)
-    with pytest.raises(ValueError, match=r"UAV 4: IMU sample 777"):
-        ekf.run_tc(ds, 4)
+    with pytest.raises(DataError, match=r"'imu_gyro_radps' has 1 non-finite values \(first at"
+                       r" index \(4, 777, 1\)\)"):
+        replace(quick_ds, imu_gyro_radps=gyro)
     accel = quick_ds.imu_accel_mps2.copy()
     accel[0, 5, 0] = np.inf
-    with pytest.raises(ValueError, match="not finite"):
-        ekf.run_tc(replace(quick_ds, imu_accel=accel), 0)
+    with pytest.raises(DataError, match="imu_accel_mps2"):
+        replace(quick_ds, imu_accel_mps2=accel)
 
 
 def test_range_processor_hook_and_solution_contract(quick_ds):
@@ -530,9 +532,11 @@ def test_lower_covariance_rate_is_close_and_validated(quick_ds):
     sd_f = np.sqrt(np.trace(fast.cov_ecef, axis1=1, axis2=2))
     sd_s = np.sqrt(np.trace(slow.cov_ecef, axis1=1, axis2=2))
     np.testing.assert_allclose(sd_s, sd_f, rtol=0.05)
-    for bad in (0.0, 300.0, 7.0):
+    for bad in (300.0, 7.0):
         with pytest.raises(ValueError, match="cov_rate_hz"):
             ekf.run_tc(ds, 0, ekf.EkfConfig(cov_rate_hz=bad))
+    with pytest.raises(ValueError, match="cov_rate_hz"):
+        ekf.EkfConfig(cov_rate_hz=-1.0)
 
 
 def test_initial_state_comes_from_the_dataset_not_truth(quick_ds):

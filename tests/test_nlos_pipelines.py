@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from fgnav.config import NlosConfig
+from fgnav.metrics import nlos_scores, position_metrics
 from fgnav.nlos import ALPHA_TABLE_5_1, NlosDetector, alpha_for_satellites
 from fgnav.pipelines import RunContext, get
 from fgnav.scenario import load_scenario
@@ -51,21 +52,23 @@ def ctx_8sats():
 
 def test_detector_precision_recall_thesis_8sats(ctx_8sats):
     r = get("ekf:detect").run(ctx_8sats)[0]
-    d = r.extras["nlos_detection"]
+    scores = nlos_scores(ctx_8sats.ds, r.record)
+    d = scores["nlos_detection"]
     assert d["precision"] >= 0.95 and d["recall"] >= 0.95, d
     assert d["mean_delay_s"] <= 0.2
-    dist = r.extras["distance_rmse_m"]
-    # Compensated ranges are scored against the TRUE distance (DESIGN item 8): about a metre on
+    dist = scores["distance_rmse_m"]
+    # Compensated ranges are scored against the TRUE distance: about a metre on
     # NLOS samples (the INS/EKF prediction's error; 1.03 m measured), against ~50 m raw.
     assert dist["nlos_samples"] < 2.0 and dist["raw_nlos_samples"] > 40.0
 
 
 @pytest.mark.parametrize("nlos", ["detect", "irwgh"])
 def test_nlos_processing_beats_raw_ranges(ctx_8sats, nlos):
-    none = ctx_8sats.metrics(get("ekf:none").run(ctx_8sats)[0].host)
+    ds = ctx_8sats.ds
+    none = position_metrics(get("ekf:none").run(ctx_8sats)[0].host, ds).as_dict()
     proc = get(f"ekf:{nlos}").run(ctx_8sats)[0]
-    m = ctx_8sats.metrics(proc.host)
+    m = position_metrics(proc.host, ds).as_dict()
     assert m["rmse_3d_m"] < 0.5 * none["rmse_3d_m"], (m["rmse_3d_m"], none["rmse_3d_m"])
     if nlos == "irwgh":
-        s = proc.extras["rwgh_solves_per_epoch"]
+        s = nlos_scores(ds, proc.record)["rwgh_solves_per_epoch"]
         assert s["max"] == 141  # improved RWGH, subsets from 4, n = 9 (DESIGN item 6)

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from fgnav.cli import main
-from fgnav.measurements import DataError, load_dataset, save_dataset
+from fgnav.errors import DataError
+from fgnav.measurements import load_dataset, save_dataset
 from fgnav.scenario import (
     SCENARIO_DIR,
     ScenarioError,
@@ -126,7 +127,7 @@ def test_simulate_writes_loadable_dataset(tmp_path, capsys):
     out = tmp_path / "d.npz"
     assert main(["simulate", "quick", "--duration", "10", "--seed", "3", "-o", str(out)]) == 0
     with np.load(out, allow_pickle=False) as z:
-        assert "scenario_toml" in z.files and z["imu_gyro"].shape == (10, 1001, 3)
+        assert "scenario_toml" in z.files and z["imu_gyro_radps"].shape == (10, 1001, 3)
     ds = load_dataset(out)
     assert ds.scenario.seed == 3 and ds.scenario.duration_s == 10.0
     assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]  # no temporary left behind
@@ -142,14 +143,14 @@ def test_dataset_loader_checks_shapes(tmp_path, quick_ds):
     p = save_dataset(quick_ds, tmp_path / "q.npz")
     with np.load(p, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
-    arrays["uwb_range"] = arrays["uwb_range"][:, :-1]
+    arrays["uwb_range_m"] = arrays["uwb_range_m"][:, :-1]
     bad = tmp_path / "bad.npz"
     np.savez(bad, **arrays)
-    with pytest.raises(DataError, match="uwb_range"):
+    with pytest.raises(DataError, match="uwb_range_m"):
         load_dataset(bad)
-    del arrays["uwb_range"]
+    del arrays["uwb_range_m"]
     np.savez(bad, **arrays)
-    with pytest.raises(DataError, match="missing array 'uwb_range'"):
+    with pytest.raises(DataError, match="missing array 'uwb_range_m'"):
         load_dataset(bad)
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(DataError):
@@ -163,11 +164,13 @@ def test_scenario_files_are_in_the_package():
 def test_dataset_doc_lists_every_array():
     from pathlib import Path
 
-    from fgnav.measurements import ARRAYS
+    from fgnav.measurements import MEASUREMENT_ARRAYS, SPEC_FIELDS, TRUTH_ARRAYS
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "dataset.md").read_text()
-    for name, (shape, _) in ARRAYS.items():
+    for name, (shape, _) in {**MEASUREMENT_ARRAYS, **TRUTH_ARRAYS}.items():
         assert f"`{name}` | ({shape})" in doc, name
+    for name in SPEC_FIELDS:
+        assert f"`spec_{name}`" in doc, name
 
 
 def test_readme_lists_every_scenario_key():

@@ -48,8 +48,9 @@ def test_truth_is_smooth_and_physical(quick_ds):
 def test_imu_white_noise_matches_spec(quick_ds):
     ds, cfg = quick_ds, quick_ds.scenario.imu
     dt = ds.dt_imu
-    for name, rpsd in (("gyro", cfg.gyro_arw_rpsd), ("accel", cfg.accel_vrw_rpsd)):
-        err = getattr(ds, f"imu_{name}") - getattr(ds, f"truth_{name}")
+    for meas, true, rpsd in ((ds.imu_gyro_radps, ds.truth.gyro_radps, cfg.gyro_arw_rpsd),
+                             (ds.imu_accel_mps2, ds.truth.accel_mps2, cfg.accel_vrw_rpsd)):
+        err = meas - true
         # First differences remove the slowly varying biases; white part has var 2 sd^2.
         sd = np.std(np.diff(err, axis=1)) / np.sqrt(2.0)
         expected = rpsd / np.sqrt(dt)

@@ -1,0 +1,44 @@
+"""The package's layers, checked by import-linter (contracts in pyproject.toml)."""
+
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _lint(cwd: Path) -> subprocess.CompletedProcess:
+    exe = shutil.which("lint-imports")
+    if exe is None:
+        pytest.fail("lint-imports (import-linter) is not installed: pip install -e '.[test]'")
+    return subprocess.run([exe, "--no-cache"], cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_import_contracts_hold():
+    res = _lint(ROOT)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "broken" not in res.stdout.lower().replace("0 broken", "")
+
+
+def test_a_cycle_breaks_the_contracts(tmp_path):
+    """A deliberately added upward import (the EKF importing the CLI) is caught."""
+    copy = tmp_path / "repo"
+    shutil.copytree(ROOT / "fgnav", copy / "fgnav",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.so"))
+    shutil.copy(ROOT / "pyproject.toml", copy / "pyproject.toml")
+    bad = copy / "fgnav" / "ekf" / "_cycle.py"
+    bad.write_text(textwrap.dedent("""\
+        from fgnav.cli import main  # an upward import: ekf -> cli -> ... -> ekf
+        """))
+    env_path = str(copy)
+    res = subprocess.run([shutil.which("lint-imports"), "--no-cache"], cwd=copy,
+                         capture_output=True, text=True, timeout=300,
+                         env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"
+                              + ":" + str(Path(sys.executable).parent)})
+    assert res.returncode != 0, res.stdout
+    assert "fgnav.ekf" in res.stdout and "fgnav.cli" in res.stdout
