@@ -10,9 +10,10 @@ import pytest
 from fgnav import geodesy
 from fgnav.constants import C_M_PER_S
 from fgnav.ekf import EkfConfig, run_cooperative, run_wingmen
+from fgnav.graph import factors_uwb as FU
 from fgnav.graph import keys as K
 from fgnav.graph import model
-from fgnav.graph import solver as solver_mod
+from fgnav.graph.settings import GraphSensorSettings, sensor_settings
 from fgnav.graph.solver import GraphConfig, run_graph
 from fgnav.metrics import position_metrics
 from fgnav.pipelines import RunContext, get
@@ -32,6 +33,21 @@ def noise_free_ds():
     return simulate(load_scenario("quick", NOISE_FREE, duration_s=40.0))
 
 
+def _sensors(**changes) -> GraphSensorSettings:
+    """Sensor settings with the ``quick`` scenario's noise (SI), ``changes`` applied."""
+    fields = dict(
+        gyro_arw_rpsd=np.deg2rad(0.1) / 60.0, accel_vrw_rpsd=0.05 / 60.0,
+        gyro_bias_sd_rad_s=np.deg2rad(0.1) / 3600.0,
+        gyro_markov_sd_rad_s=np.deg2rad(0.1) / 3600.0, gyro_markov_tau_s=3600.0,
+        accel_markov_sd_m_s2=0.01 * 9.80665, accel_markov_tau_s=1800.0, gnss_rate_hz=1.0,
+        pr_sigma_m=3.0, prr_sigma_mps=0.03, clock_bias_rpsd=np.sqrt(2e-19 / 2.0),
+        clock_drift_rpsd=np.sqrt(2.0 * np.pi**2 * 2e-20), clock_bias_init_sd_s=1e-6,
+        clock_drift_init_sd_s_per_s=1e-7, uwb_rate_hz=10.0, uwb_sigma_m=0.15,
+        init_pos_sd_m=3.0, init_vel_sd_mps=0.1, init_att_sd_rad=(8.7e-4, 8.7e-4, 5.2e-3))
+    fields.update(changes)
+    return GraphSensorSettings(**fields)
+
+
 def _truth_state(ds, frame, u, i):
     C = quat_wxyz_to_dcm(ds.truth_quat_nb[u, i])
     return frame.nav_state(ds.truth_lla[u, i], ds.truth_vel_enu[u, i], C)
@@ -40,7 +56,7 @@ def _truth_state(ds, frame, u, i):
 def test_factor_residuals_vanish_at_truth(noise_free_ds):
     """Simulator and gtsam factors agree: residuals at the true state are ~0."""
     ds = noise_free_ds
-    s = ds.scenario
+    sensors = sensor_settings(ds)
     frame = model.TangentFrame(ds.origin_lla)
     u, e = 0, 10
     i = int(ds.gnss_imu_index[e])
@@ -72,7 +88,7 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
                                     frame.ecef_T_nav, np.zeros(3), 1.0, 0.0, nm)
         assert abs(fd.unwhitenedError(vals)[0]) < 1e-5  # 10 um/s (constant drift here)
     # IMU factor between the true states with the ideal IMU.
-    params = model.imu_params(s, frame.n_gravity(st0.position()), frame.omega_t, 1e-6)
+    params = model.imu_params(sensors, frame.n_gravity(st0.position()), frame.omega_t, 1e-6)
     pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
     for j in range(int(ds.gnss_imu_index[e - 1]), i):
         pim.integrateMeasurement(ds.imu_accel[u, j], ds.imu_gyro[u, j], ds.dt_imu)
@@ -103,7 +119,7 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
     # The two-state clock ("drift" model): the transition factor at the true [bias, drift] of
     # two epochs is ~0 (noise-free clock, process noise floored at 1e-30 s^2/s), and the
     # Doppler factor on the back key b - T d and the bias key is ~0 at truth.
-    T = 1.0 / s.gnss.rate_hz
+    T = 1.0 / sensors.gnss_rate_hz
     d = ds.truth_clock_drift[u]
     M = model.clock_state_matrix(T)
     F = np.array([[1.0, T], [0.0, 1.0]])
@@ -111,7 +127,7 @@ def test_factor_residuals_vanish_at_truth(noise_free_ds):
           K.clock_back_key(u, 21)]
     z = [b[e - 1], b[e - 1] - T * d[e - 1], b[e], b[e] - T * d[e]]
     ft = model.clock_gaussian_factor(kc, list(-(F @ M).T) + list(M.T), np.zeros(2),
-                                     model.clock_process_noise(s, T), at=z)
+                                     model.clock_process_noise(sensors, T), at=z)
     vals_t = gtsam.Values()
     for key, zj in zip(kc, z, strict=True):
         vals_t.insert(key, float(zj))
@@ -141,9 +157,9 @@ def test_clock_gaussian_factor_is_the_gaussian():
         vals.insert(key, float(xi))
     r = A @ x - mean
     assert f.error(vals) == pytest.approx(0.5 * r @ np.linalg.solve(C, r), rel=1e-12)
-    s = load_scenario("quick")
-    sf, sg = s.gnss.clock_bias_rpsd**2, s.gnss.clock_drift_rpsd**2
-    Q = model.clock_process_noise(s, 2.0)
+    sensors = _sensors()
+    sf, sg = sensors.clock_bias_rpsd**2, sensors.clock_drift_rpsd**2
+    Q = model.clock_process_noise(sensors, 2.0)
     assert Q == pytest.approx(np.array([[2 * sf + 8 * sg / 3, 2 * sg], [2 * sg, 2 * sg]]))
 
 
@@ -200,34 +216,65 @@ def test_wingman_points_follow_the_shared_ecef_covariance_across_gaps(noise_free
     """Through the builder: points in the tangent frame get the shared ECEF covariance rotated,
     a gap of n keyframes is bridged with phi^n (in the ECEF-Cholesky normalisation), and a
     NaN or non-positive-definite shared covariance adds no point."""
-    ds = noise_free_ds
-    b = solver_mod._Builder(ds, GraphConfig(), "host", [0], None, None, None)
-    R = b.frame.R_et
+    R = model.TangentFrame(noise_free_ds.origin_lla).R_et
+    kf_dt, tau = 1.0, GraphConfig().wingman_error_tau_s
     rng = np.random.default_rng(8)
-    graph, vals, covs, means = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, {}
+    graph, vals, covs, means, kinds = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, {}, []
+    end = None
     for k in (0, 1, 2, 5):
         Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
         covs[k] = Q @ np.diag(np.array([9.0, 4.0, 16.0]) * np.exp(-k) + 0.2) @ Q.T
         means[k] = rng.standard_normal(3) * 50.0
-        key = b._wingman_point(1, k, means[k], covs[k], lambda f, kind: graph.add(f), vals)
-        assert key == K.point_key(1, k)
-    assert graph.size() == 4 and len(b.chain_start_prior) == 0  # one prior, three chain links
+        wp = FU.wingman_point(1, k, means[k], covs[k], end, R_et=R, kf_dt_s=kf_dt, tau_s=tau,
+                              max_gap_kf=10**9)
+        assert wp.key == K.point_key(1, k) and wp.start_prior is None
+        graph.add(wp.factor)
+        vals.insert(wp.key, wp.value)
+        kinds.append(wp.kind)
+        end = wp.end
+    assert kinds == ["wingman"] + ["wingman chain"] * 3  # one prior, three chain links
     marg = gtsam.Marginals(graph, vals)
     for k, C in covs.items():
         C_t = R.T @ (C + np.eye(3) * 1e-8) @ R
         assert marg.marginalCovariance(K.point_key(1, k)) == pytest.approx(C_t, rel=1e-6)
     J = marg.jointMarginalCovariance([K.point_key(1, 2), K.point_key(1, 5)]).fullMatrix()
     Li = [np.linalg.inv(R.T @ np.linalg.cholesky(covs[k] + np.eye(3) * 1e-8)) for k in (2, 5)]
-    phi3 = np.exp(-3 * b.kf_dt / GraphConfig().wingman_error_tau_s)
+    phi3 = np.exp(-3 * kf_dt / tau)
     assert Li[1] @ J[3:, :3] @ Li[0].T == pytest.approx(phi3 * np.eye(3), abs=1e-6)
     bad = np.diag([1.0, -1.0, 1.0])
     for cov in (bad, np.full((3, 3), np.nan)):
-        assert b._wingman_point(1, 6, means[5], cov, lambda f, kind: graph.add(f), vals) is None
-    assert b.n_wingman_invalid == 2 and graph.size() == 4
+        assert FU.wingman_point(1, 6, means[5], cov, end, R_et=R, kf_dt_s=kf_dt, tau_s=tau,
+                                max_gap_kf=10**9) is None
+    # a link keeps the prior a restarted chain would start with; a gap beyond max_gap_kf, or
+    # tau = 0, starts a new chain
+    wp = FU.wingman_point(1, 6, means[5], covs[5], end, R_et=R, kf_dt_s=kf_dt, tau_s=tau,
+                          max_gap_kf=1, with_start_prior=True)
+    assert wp.kind == "wingman chain" and isinstance(wp.start_prior, gtsam.PriorFactorPoint3)
+    for gap_kf, tau_s in ((2, tau), (1, 0.0)):
+        wp = FU.wingman_point(1, 5 + gap_kf, means[5], covs[5], end, R_et=R, kf_dt_s=kf_dt,
+                              tau_s=tau_s, max_gap_kf=1, with_start_prior=True)
+        assert wp.kind == "wingman" and wp.start_prior is None
+
+
+class _FailOnce:
+    """Back-end test double: the first update that adds x(0, k) raises as gtsam does on an
+    indeterminant system; everything else goes to the real back-end."""
+
+    def __init__(self, inner, k):
+        self.inner, self.key, self.armed = inner, K.pose_key(0, k), True
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def update(self, graph, values, stamps):
+        if self.armed and values.exists(self.key):
+            self.armed = False
+            raise RuntimeError("Indeterminant linear system detected near variable 7")
+        return self.inner.update(graph, values, stamps)
 
 
 @pytest.mark.parametrize("solver", ["isam2", "fixedlag", "sliding"])
-def test_failure_rebuild_keeps_the_wingman_chains_anchored(solver, monkeypatch):
+def test_failure_rebuild_keeps_the_wingman_chains_anchored(solver):
     """A forced failure at 30 s, with NLOS-like gaps in two links around it (one spans the
     sliding window's anchor at 30 s, so a chain continues from a point older than the anchor's
     keyframe through the re-anchoring at 35 s): the rebuild
@@ -241,18 +288,8 @@ def test_failure_rebuild_keeps_the_wingman_chains_anchored(solver, monkeypatch):
     r[1, (ds.t_uwb > 27) & (ds.t_uwb <= 32)] = np.nan  # spans the sliding anchor at 30 s
     cfg = GraphConfig(solver=solver, fixed_lag_s=5.0, window_s=10.0)
     ref = run_graph(ds, cfg, "host", wingmen=ctx.wingmen, ranges=r).causal[0]
-    update = solver_mod._Builder._update
-    state = {"armed": True}
-
-    def failing_update(self, graph, values, stamps):
-        if (state["armed"] and values.exists(K.pose_key(0, 30))
-                and not self.values.exists(K.pose_key(0, 31))):
-            state["armed"] = False
-            raise RuntimeError("Indeterminant linear system detected near variable 7")
-        return update(self, graph, values, stamps)
-
-    monkeypatch.setattr(solver_mod._Builder, "_update", failing_update)
-    out = run_graph(ds, cfg, "host", wingmen=ctx.wingmen, ranges=r)
+    out = run_graph(ds, cfg, "host", wingmen=ctx.wingmen, ranges=r,
+                    wrap_backend=lambda backend: _FailOnce(backend, 30))
     assert [f["kind"] for f in out.info["failures"]] == ["indeterminant"]
     d = np.linalg.norm(out.causal[0].ecef - ref.ecef, axis=-1)[ref.t >= 30.0]
     assert d[0] < 0.3 and d.max() < 1.5, (d[0], d.max())
@@ -269,13 +306,12 @@ def test_keyframe_rate_must_fit_gnss_and_uwb(hz, quick_ds):
 def test_gauss_markov_bias_transition_is_stationary():
     """Accelerometer bias: exact first-order Gauss-Markov (variance stays sigma^2); gyro: random
     walk with the Markov part's PSD (variance grows by 2 sigma^2 dt / tau per step)."""
-    s = load_scenario("quick")
+    imu = _sensors()
     dt, n = 1.0, 30
-    phi, sd = model.bias_transition(s, dt)
-    imu = s.imu
+    phi, sd = model.bias_transition(imu, dt)
     assert phi[:3] == pytest.approx(np.exp(-dt / imu.accel_markov_tau_s))
     assert np.all(phi[3:] == 1.0)
-    s0 = model.bias_prior_sigmas(s)
+    s0 = model.bias_prior_sigmas(imu)
     keys = [K.bias_key(0, k) for k in range(n)]
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorConstantBias(keys[0], gtsam.imuBias.ConstantBias(),
@@ -483,34 +519,39 @@ def test_reanchoring_keeps_estimate_and_covariance(mode, clock_model):
         "init.pos_sd_m=0.01", "init.vel_sd_mps=0.001", "init.att_sd_deg=[0.001, 0.001, 0.001]",
         "uwb.nlos_links=0"], duration_s=40.0, seed=2))
     ctx = RunContext(ds)
+    uavs = [0] if mode == "host" else list(range(ds.n_uavs))
     checks = []
-    orig = solver_mod._Builder._reanchor
 
-    def watched(self, k, a, prior):
-        keys = [K.pose_key(u, k) for u in self.uavs] + [K.clock_key(u, k) for u in self.uavs]
-        if self.drift_clock:
-            keys += [K.clock_back_key(u, k) for u in self.uavs]
+    class Watch:
+        """Reads the newest estimate and covariance around every re-anchoring."""
 
-        def state():
-            cov = self.solver.jointMarginalCovariance(keys).fullMatrix()
-            pos = [self.solver.calculateEstimatePose3(K.pose_key(u, k)).translation()
-                   for u in self.uavs]
-            return np.array(pos), cov
+        def __init__(self, inner):
+            self.inner = inner
 
-        before = state()
-        assert orig(self, k, a, prior)
-        checks.append((before, state()))
-        return True
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
 
-    solver_mod._Builder._reanchor = watched
-    try:
-        run_graph(ds, GraphConfig(solver="sliding", window_s=10.0, fixed_lag_s=5.0,
-                                  clock_model=clock_model, relinearize_threshold=0.01,
-                                  relinearize_skip=1, wildfire=1e-6), mode,
-                  wingmen=ctx.wingmen if mode == "host" else None,
-                  ranges=ds.uwb_range)
-    finally:
-        solver_mod._Builder._reanchor = orig
+        def after_update(self, k, t_k, boundary):
+            keys = [K.pose_key(u, k) for u in uavs] + [K.clock_key(u, k) for u in uavs]
+            if clock_model == "drift":
+                keys += [K.clock_back_key(u, k) for u in uavs]
+
+            def state():
+                pos = [self.inner.pose(K.pose_key(u, k)).translation() for u in uavs]
+                return np.array(pos), self.inner.joint_covariance(keys)
+
+            before = state()
+            moved = self.inner.after_update(k, t_k, boundary)
+            if moved:
+                checks.append((before, state()))
+            return moved
+
+    out = run_graph(ds, GraphConfig(solver="sliding", window_s=10.0, fixed_lag_s=5.0,
+                                    clock_model=clock_model, relinearize_threshold=0.01,
+                                    relinearize_skip=1, wildfire=1e-6), mode,
+                    wingmen=ctx.wingmen if mode == "host" else None,
+                    ranges=ds.uwb_range, wrap_backend=Watch)
+    assert out.info["reanchors"] == 3
     assert len(checks) == 3
     for (p0, c0), (p1, c1) in checks:
         assert np.max(np.linalg.norm(p1 - p0, axis=-1)) < 1e-3
@@ -530,8 +571,6 @@ def test_ranges_are_moved_along_the_wingman_arc_not_its_update_jump():
     """Samples before a keyframe are moved to it along the wingman's propagated arc
     (extrapolated from its samples since the previous keyframe), not with its updated position
     at the keyframe: a quadratic arc is continued exactly and a jump at t_k is ignored."""
-    from types import SimpleNamespace
-
     kf_idx = np.array([0, 100, 200])
     uwb_idx = np.arange(0, 201, 10)
     t = uwb_idx.astype(float)
@@ -539,8 +578,7 @@ def test_ranges_are_moved_along_the_wingman_arc_not_its_update_jump():
     wt = arc.copy()
     wt[10] += np.array([0.3, -0.2, 0.1])  # the wingman's update at keyframe 1 (t = 100)
     wt[20] += np.array([-0.1, 0.4, 0.2])
-    b = SimpleNamespace(kf_idx=kf_idx, uwb_idx=uwb_idx)
     for k, m_k in ((1, 10), (2, 20)):
-        end = solver_mod._Builder._wing_arc_end(b, wt, m_k, k)
+        end = FU.wing_arc_end(wt, m_k, k, kf_idx, uwb_idx)
         assert end == pytest.approx(arc[m_k], abs=1e-9)
-    assert np.all(solver_mod._Builder._wing_arc_end(b, wt, 0, 0) == wt[0])
+    assert np.all(FU.wing_arc_end(wt, 0, 0, kf_idx, uwb_idx) == wt[0])

@@ -1,7 +1,7 @@
-"""Frames, noise models and factor construction for the GTSAM graphs (DESIGN.md, "GTSAM 4.3
-pieces to use"). Only :mod:`fgnav.graph` imports gtsam.
+"""Frames, noise models and factor construction for the GTSAM graphs. Only :mod:`fgnav.graph`
+imports gtsam.
 
-Tangent frame ``t``: ENU at the scenario origin, earth-fixed. A UAV pose is ``Pose3(R_tb, p_t)``
+Tangent frame ``t``: ENU at the dataset's origin, earth-fixed. A UAV pose is ``Pose3(R_tb, p_t)``
 (gtsam tangent order [rot, trans], perturbation on the right: the translation block of a pose
 covariance is resolved in the body frame). ``ecef_T_nav`` maps tangent coordinates to ECEF for
 the GNSS factors.
@@ -26,8 +26,8 @@ import numpy as np
 
 from fgnav import geodesy
 from fgnav.constants import C_M_PER_S, OMEGA_IE_RAD_PER_S
+from fgnav.graph.settings import GraphSensorSettings
 from fgnav.rotations import quat_wxyz_to_dcm
-from fgnav.scenario import Scenario
 
 __all__ = ["TangentFrame", "imu_params", "bias_prior_sigmas", "range_noise", "KERNELS",
            "sagnac_m", "sagnac_rate_mps", "clock_second_difference_sd_s", "doppler_sigma_mps",
@@ -92,10 +92,11 @@ class TangentFrame:
                               quat_wxyz_to_dcm(ds.init_quat_nb[uav]))
 
 
-def imu_params(s: Scenario, n_gravity, omega_t, integration_cov: float, combined=True):
-    """Preintegration parameters from the scenario's IMU specification.
+def imu_params(sensors: GraphSensorSettings, n_gravity, omega_t, integration_cov: float,
+               combined=True):
+    """Preintegration parameters from the IMU noise in ``sensors``.
 
-    White noises are the continuous PSDs of the simulator (ARW^2, VRW^2); ``integration_cov``
+    White noises are the continuous PSDs of ``sensors`` (ARW^2, VRW^2); ``integration_cov``
     regularises the position integration (see GraphConfig). ``combined`` (for
     ``CombinedImuFactor``, ``PreintegrationCombinedParams``): gtsam's biases are random walks;
     the first-order Gauss-Markov biases of the IMU model are given the random-walk PSD
@@ -104,7 +105,7 @@ def imu_params(s: Scenario, n_gravity, omega_t, integration_cov: float, combined
     ``PreintegrationParams`` for ``ImuFactor``, the biases carried by :func:`bias_transition`
     factors (``GraphConfig.imu_bias_model = "gauss-markov"``).
     """
-    imu = s.imu
+    imu = sensors
     cls = gtsam.PreintegrationCombinedParams if combined else gtsam.PreintegrationParams
     p = cls(np.asarray(n_gravity, dtype=float))
     p.setGyroscopeCovariance(np.eye(3) * max(imu.gyro_arw_rpsd, 1e-12) ** 2)
@@ -119,7 +120,7 @@ def imu_params(s: Scenario, n_gravity, omega_t, integration_cov: float, combined
     return p
 
 
-def bias_transition(s: Scenario, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+def bias_transition(sensors: GraphSensorSettings, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """(phi (6,), sd (6,)) of the bias transition b_k = diag(phi) b_{k-1} + w, w ~ N(0,
     diag(sd^2)), ConstantBias order [acc, gyro], over ``dt_s``.
 
@@ -128,7 +129,7 @@ def bias_transition(s: Scenario, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     cannot revert to an unknown constant, so it stays a random walk (phi = 1) with the
     Markov part's PSD 2 sigma^2 / tau, as in :func:`imu_params`.
     """
-    imu = s.imu
+    imu = sensors
     phi_a = math.exp(-dt_s / imu.accel_markov_tau_s)
     var_a = max((1.0 - phi_a**2) * imu.accel_markov_sd_m_s2**2, 1e-16 * dt_s)
     var_g = max(2.0 * imu.gyro_markov_sd_rad_s**2 / imu.gyro_markov_tau_s * dt_s,
@@ -169,9 +170,9 @@ def wingman_error_factor(key_prev, key, p_prev, p, L_inv_prev, L_inv, phi: float
     return gtsam.LinearContainerFactor(jf, lin)
 
 
-def bias_prior_sigmas(s: Scenario) -> np.ndarray:
+def bias_prior_sigmas(sensors: GraphSensorSettings) -> np.ndarray:
     """Prior 1-sigma of ConstantBias [acc (3) m/s^2, gyro (3) rad/s]."""
-    imu = s.imu
+    imu = sensors
     sa = max(imu.accel_markov_sd_m_s2, 1e-6)
     sg = max(math.hypot(imu.gyro_bias_sd_rad_s, imu.gyro_markov_sd_rad_s), 1e-9)
     return np.r_[np.full(3, sa), np.full(3, sg)]
@@ -188,7 +189,7 @@ KERNELS = {
     "atukey": (gtsam.noiseModel.mEstimator.AsymmetricTukey, 4.6851),
 }
 """Robust kernels for UWB range factors. The asymmetric ones use ``ReweightScheme.Scalar``:
-only then are they one-sided in gtsam 4.3 (DESIGN.md); they down-weight ranges measured too
+only then are they one-sided in gtsam 4.3; they down-weight ranges measured too
 long, the direction of NLOS errors."""
 
 
@@ -228,7 +229,7 @@ def sagnac_rate_mps(r_sat_e, v_sat_e, r_rx_e, v_rx_e):
     )
 
 
-def doppler_sigma_mps(s: Scenario, dt_s: float) -> float:
+def doppler_sigma_mps(sensors: GraphSensorSettings, dt_s: float) -> float:
     """1-sigma of a Doppler factor [m/s].
 
     gtsam's DopplerFactorArm models the clock drift as (b_k - b_{k-1}) / dt, the mean drift over
@@ -236,11 +237,11 @@ def doppler_sigma_mps(s: Scenario, dt_s: float) -> float:
     S_g the two differ by a variance S_g dt / 3, added to the measurement noise
     (0.11 m/s for the TCXO default against 0.03 m/s of noise).
     """
-    g = s.gnss
+    g = sensors
     return math.sqrt(g.prr_sigma_mps**2 + C_M_PER_S**2 * g.clock_drift_rpsd**2 * dt_s / 3.0)
 
 
-def clock_second_difference_sd_s(s: Scenario, dt_s: float) -> float:
+def clock_second_difference_sd_s(sensors: GraphSensorSettings, dt_s: float) -> float:
     """1-sigma [s] of b_k - 2 b_{k-1} + b_{k-2} under the simulator's two-state clock.
 
     The drift is implicit in consecutive biases (the GNSS factors have no drift key). With
@@ -248,7 +249,7 @@ def clock_second_difference_sd_s(s: Scenario, dt_s: float) -> float:
     between consecutive second differences is neglected). A floor of 1e-12 s keeps the factor
     finite for a noise-free clock.
     """
-    g = s.gnss
+    g = sensors
     var = 2.0 / 3.0 * g.clock_drift_rpsd**2 * dt_s**3 + 2.0 * g.clock_bias_rpsd**2 * dt_s
     return max(math.sqrt(var), 1e-12)
 
@@ -258,8 +259,7 @@ def linear_clock_factor(keys, coeffs, sd: float, lin: gtsam.Values):
 
     ``LinearContainerFactor`` over a ``JacobianFactor`` linearised at the values ``lin`` holds
     for ``keys`` (any point: the model is linear; ``lin`` may hold other keys too), so no
-    Python callback runs in the solver and no Python float is inserted into a ``Values``
-    (that costs ~30 us per value in the wrapper, against ~1 us to read one).
+    Python callback runs in the solver and no Python float is inserted into a ``Values``.
     """
     coeffs = [float(c) for c in coeffs]
     x0 = sum(c * lin.atDouble(k) for k, c in zip(keys, coeffs, strict=True))
@@ -276,7 +276,7 @@ def _sigma1(sd: float):
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([sd]))
 
 
-def clock_process_noise(s: Scenario, dt_s: float) -> np.ndarray:
+def clock_process_noise(sensors: GraphSensorSettings, dt_s: float) -> np.ndarray:
     """Discrete process noise (2, 2) of the two-state clock [bias s, drift s/s] over ``dt_s``.
 
     Exact discretisation of the simulator's clock (bias random walk S_f = h0/2, drift random
@@ -284,7 +284,7 @@ def clock_process_noise(s: Scenario, dt_s: float) -> np.ndarray:
     ``[[S_f dt + S_g dt^3 / 3, S_g dt^2 / 2], [S_g dt^2 / 2, S_g dt]]``. Floors of 1e-30 s^2/s
     keep it positive definite for a noise-free clock.
     """
-    g = s.gnss
+    g = sensors
     sf = max(g.clock_bias_rpsd**2, 1e-30)
     sg = max(g.clock_drift_rpsd**2, 1e-30)
     return np.array([[sf * dt_s + sg * dt_s**3 / 3.0, sg * dt_s**2 / 2.0],

@@ -1,0 +1,282 @@
+"""The factors and initial guesses of one keyframe, composed from the factor builders
+(:mod:`.factors_imu`, :mod:`.factors_gnss`, :mod:`.factors_uwb`).
+
+Per UAV u at keyframe k: the initial priors (k = 0) or the IMU factor from k-1, the clock
+factors, then the GNSS factors; then the UWB factors of every link; the clock and bias
+transition factors last, linearised at the stored initial guesses.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from fgnav.dataset import Dataset
+from fgnav.graph import factors_gnss as FG
+from fgnav.graph import factors_imu as FI
+from fgnav.graph import factors_uwb as FU
+from fgnav.graph import keys as K
+from fgnav.graph import model
+from fgnav.graph.config import GraphConfig
+from fgnav.graph.settings import GraphSensorSettings
+from fgnav.graph.store import FactorStore
+from fgnav.solution import Solution
+
+__all__ = ["KeyframeLayout", "KeyframeBuilder"]
+
+
+class KeyframeLayout:
+    """Keyframe times of a dataset and the GNSS and UWB epochs on them.
+
+    Attributes
+    ----------
+    kf_idx : ndarray (K,)
+        IMU sample index of each keyframe.
+    kf_dt_s : float
+        Keyframe interval [s].
+    kf_gnss : list
+        GNSS epoch at each keyframe, None where there is none.
+    uwb_idx : ndarray (M,)
+        IMU sample index of each UWB epoch.
+    kf_uwb : ndarray (M,)
+        Keyframe each UWB epoch belongs to: the one at or after it, (t_{k-1}, t_k].
+
+    Raises ``ValueError`` if ``keyframe_hz`` is not a divisor of the IMU rate, a multiple of
+    the GNSS rate, or (with ranges) a divisor of the UWB rate.
+    """
+
+    def __init__(self, ds: Dataset, keyframe_hz: float, sensors: GraphSensorSettings,
+                 with_ranges: bool):
+        imu_rate = 1.0 / ds.dt_imu
+        step = imu_rate / keyframe_hz
+        if abs(step - round(step)) > 1e-9:
+            raise ValueError(f"IMU rate {imu_rate:g} Hz is not a multiple of keyframe_hz")
+        self.kf_idx = np.arange(0, ds.t_imu.size, int(round(step)))
+        self.kf_dt_s = float(round(step)) * ds.dt_imu
+        gnss_at = {int(i): e for e, i in enumerate(ds.gnss_imu_index)}
+        self.kf_gnss = [gnss_at.get(int(i)) for i in self.kf_idx]
+        n_gnss = keyframe_hz / sensors.gnss_rate_hz
+        if (n_gnss < 1.0 - 1e-9 or abs(n_gnss - round(n_gnss)) > 1e-9
+                or any(g is None for g in self.kf_gnss[:: int(round(n_gnss))])):
+            raise ValueError(f"keyframe_hz ({keyframe_hz:g} Hz) must be a multiple of the"
+                             f" GNSS rate ({sensors.gnss_rate_hz:g} Hz)")
+        n_uwb = sensors.uwb_rate_hz / keyframe_hz
+        if with_ranges and (n_uwb < 1.0 - 1e-9 or abs(n_uwb - round(n_uwb)) > 1e-9):
+            raise ValueError(f"keyframe_hz ({keyframe_hz:g} Hz) must divide the UWB rate"
+                             f" ({sensors.uwb_rate_hz:g} Hz): every keyframe needs a UWB epoch")
+        self.uwb_idx = ds.uwb_imu_index
+        self.kf_uwb = np.searchsorted(self.kf_idx, self.uwb_idx, side="left")
+
+
+class KeyframeBuilder:
+    """Builds keyframe after keyframe (:meth:`build`) from the estimates in ``est``.
+
+    Parameters
+    ----------
+    ds, cfg, mode, uavs : the run's dataset, settings, ``"host"`` / ``"swarm"`` and UAVs.
+    wingmen : list of Solution or None
+        The wingmen's shared causal solutions at the UWB epochs (host mode).
+    ranges, extra_var : ndarray (W, M) or None
+        Ranges [m] (NaN: dropped) and their extra variances [m^2].
+    sensors, layout, frame : noise settings, keyframe layout, tangent frame.
+    store : FactorStore
+        The run's store; its ``values`` are the initial guesses the linear factors are held
+        around.
+    max_gap_kf, keep_start_priors, merge_ranges :
+        From the back-end: longest gap a wingman chain bridges, whether to keep each chain
+        link's start prior in the store, whether Gaussian samples of a link are merged.
+
+    Attributes
+    ----------
+    est : dict
+        UAV -> (pose, velocity, bias, clock) of the previous keyframe, written by the run loop;
+        clock is the bias [s], or (bias, back key) [s] with the ``"drift"`` model.
+    """
+
+    def __init__(self, ds: Dataset, cfg: GraphConfig, mode: str, uavs: list[int],
+                 wingmen: list[Solution] | None, ranges, extra_var, *,
+                 sensors: GraphSensorSettings, layout: KeyframeLayout,
+                 frame: model.TangentFrame, store: FactorStore, max_gap_kf: int,
+                 keep_start_priors: bool, merge_ranges: bool):
+        self.ds, self.cfg, self.mode, self.uavs = ds, cfg, mode, uavs
+        self.wingmen, self.ranges, self.extra_var = wingmen, ranges, extra_var
+        self.sensors, self.layout, self.frame, self.store = sensors, layout, frame, store
+        self.max_gap_kf = max_gap_kf
+        self.keep_start_priors = keep_start_priors
+        self.merge_ranges = merge_ranges
+        self.kf_dt_s = layout.kf_dt_s
+        self.drift_clock = cfg.clock_model == "drift"
+        self.gm_bias = cfg.imu_bias_model == "gauss-markov"
+        self.noise = FG.gnss_noise(sensors, self.kf_dt_s, drift_clock=self.drift_clock,
+                                   clock_sd_floor_s=cfg.clock_sd_floor_s)
+        self.bias_phi, self.bias_sd = model.bias_transition(sensors, self.kf_dt_s)
+        self.range_noise = FU.RangeNoise(cfg.kernel, cfg.kernel_width)
+        # Wingmen's shared positions in the tangent frame, once.
+        self.wing_t = (None if wingmen is None
+                       else [frame.to_t(w.ecef) for w in wingmen])
+        self.est = {}
+        self.est_prev_clk = {}
+        self.chains: dict[int, FU.ChainEnd] = {}  # wingman uav -> end of its error chain
+        self.n_factors = 0
+        self.n_uwb_samples = 0
+        self.n_wingman_invalid = 0  # shared wingman solutions with NaN or non-PD covariance
+
+    def boundary_keys(self, a: int) -> list[int]:
+        """The variables that factors after keyframe ``a`` share with those up to ``a``: every
+        UAV's pose, velocity, IMU bias and clock keys at ``a`` (with the second-difference
+        clock model the clock bias at ``a - 1`` too) and each wingman's newest point if its
+        error chain may continue after ``a``."""
+        keys = []
+        for u in self.uavs:
+            keys += [K.pose_key(u, a), K.vel_key(u, a), K.bias_key(u, a), K.clock_key(u, a)]
+            if self.drift_clock:
+                keys.append(K.clock_back_key(u, a))
+            elif a >= 1:
+                keys.append(K.clock_key(u, a - 1))
+        keys += [K.point_key(w, end.k) for w, end in self.chains.items()
+                 if a - self.max_gap_kf <= end.k <= a]
+        return keys
+
+    def build(self, k: int):
+        """Keyframe ``k``'s ``(graph, values, kinds, pred)``: its new factors, the initial
+        guesses of its new variables (also inserted into the store), the kind of each factor
+        and each UAV's predicted NavState."""
+        ds, cfg, sensors, noise = self.ds, self.cfg, self.sensors, self.noise
+        graph = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        kinds = []
+
+        def add(f, kind):
+            graph.add(f)
+            kinds.append(kind)
+
+        lay = self.layout
+        ik = int(lay.kf_idx[k])
+        pred = {}
+        host_track = {}  # uav -> {imu index: predicted tangent position}
+        clock_uavs = []  # UAVs whose clock transition factor is added last
+        bias_uavs = []  # and whose bias transition factor (imu_bias_model "gauss-markov")
+        uwb_here = np.flatnonzero(lay.kf_uwb == k)
+        uwb_idx = set(int(lay.uwb_idx[j]) for j in uwb_here)
+        for u in self.uavs:
+            xk, vk, bk, ck = (K.pose_key(u, k), K.vel_key(u, k), K.bias_key(u, k),
+                              K.clock_key(u, k))
+            if k == 0:
+                st = self.frame.init_state(ds, u)
+                pred[u] = st
+                for f, kind in FI.initial_priors(u, st, sensors):
+                    add(f, kind)
+                b0 = float(ds.init_clock_bias_s[u])
+                if not self.drift_clock:  # the drift model's prior on [b0, d0] holds b0
+                    add(FG.clock_bias_prior(u, b0, sensors), "prior")
+                vals.insert(xk, st.pose())
+                vals.insert(vk, st.velocity())
+                vals.insert(bk, gtsam.imuBias.ConstantBias())
+                vals.insert(ck, b0)
+                if self.drift_clock:
+                    f, back = FG.clock_state_prior(u, b0, float(ds.init_clock_drift[u]),
+                                                   sensors, noise)
+                    add(f, "prior")
+                    vals.insert(K.clock_back_key(u, k), back)
+                host_track[u] = {ik: st.position()}
+            else:
+                pose, vel, bias, clk = self.est[u]
+                step = FI.imu_step(u, k, ds.imu_accel[u], ds.imu_gyro[u], ds.dt_imu,
+                                   int(lay.kf_idx[k - 1]), ik, pose, vel, bias,
+                                   frame=self.frame, sensors=sensors,
+                                   integration_cov=cfg.integration_cov,
+                                   gauss_markov=self.gm_bias, bias_phi=self.bias_phi,
+                                   track_at=uwb_idx)
+                host_track[u] = step.track
+                pred[u] = step.pred
+                add(step.factor, "imu")
+                if self.gm_bias:
+                    bias_uavs.append(u)
+                if self.drift_clock:
+                    c1, q1 = clk
+                    clk_pred = c1 + (c1 - q1)  # b_k = b_{k-1} + T d_{k-1}
+                    vals.insert(K.clock_back_key(u, k), float(c1))
+                elif k == 1:
+                    clk_pred = clk
+                else:
+                    clk_pred = 2 * clk - self.est_prev_clk.get(u, clk)
+                clock_uavs.append(u)
+                vals.insert(xk, step.pred.pose())
+                vals.insert(vk, step.pred.velocity())
+                vals.insert(bk, step.bias_guess)
+                vals.insert(ck, float(clk_pred))
+            for f, kind in FG.gnss_factors(ds, u, k, lay.kf_gnss[k], pred[u], self.frame,
+                                           noise, use_doppler=cfg.use_doppler):
+                add(f, kind)
+        if k > 0 and not self.drift_clock:
+            self.est_prev_clk = {u: self.est[u][3] for u in self.uavs}
+        else:
+            self.est_prev_clk = {}
+        self._uwb_factors(k, uwb_here, host_track, pred, add, vals)
+        lin = self.store.values
+        lin.insert(vals)
+        for u in clock_uavs:  # linearised at the values they hold (no Python floats inserted)
+            if self.drift_clock:
+                add(FG.clock_transition_factor(u, k, noise, lin), "clock")
+            else:
+                add(FG.clock_difference_factor(u, k, noise, sensors, lin), "clock")
+        for u in bias_uavs:
+            add(FI.bias_transition_factor(u, k, self.bias_phi, self.bias_sd, lin), "bias")
+        self.n_factors += graph.size()
+        return graph, vals, kinds, pred
+
+    def _wingman_point(self, w_uav, k, p_w_t, cov_e, add, vals):
+        wp = FU.wingman_point(w_uav, k, p_w_t, cov_e, self.chains.get(w_uav),
+                              R_et=self.frame.R_et, kf_dt_s=self.kf_dt_s,
+                              tau_s=self.cfg.wingman_error_tau_s, max_gap_kf=self.max_gap_kf,
+                              with_start_prior=self.keep_start_priors)
+        if wp is None:
+            self.n_wingman_invalid += 1
+            return None
+        add(wp.factor, wp.kind)
+        if wp.start_prior is not None:  # in case a rebuild's window cuts the chain
+            self.store.chain_start_prior[wp.key] = wp.start_prior
+        vals.insert(wp.key, wp.value)
+        self.chains[w_uav] = wp.end
+        return wp.key
+
+    def _uwb_factors(self, k, uwb_here, track, pred, add, vals):
+        if self.ranges is None or uwb_here.size == 0:
+            return
+        lay = self.layout
+        ik = int(lay.kf_idx[k])
+        host = self.mode == "host"
+        for i in range(self.ds.n_wingmen):
+            w_uav = i + 1
+            r = self.ranges[i, uwb_here]
+            if not np.isfinite(r).any():
+                continue  # the error chain bridges the gap (wingman_point)
+            if host:
+                wt = self.wing_t[i]
+                m_k = int(np.searchsorted(lay.uwb_idx, ik))
+                if m_k >= lay.uwb_idx.size or lay.uwb_idx[m_k] != ik:
+                    continue  # no shared wingman solution at this keyframe
+                other_key = self._wingman_point(w_uav, k, wt[m_k],
+                                                self.wingmen[i].cov_ecef[m_k], add, vals)
+                if other_key is None:
+                    continue  # no usable shared solution (counted in info)
+                p_w_fold = FU.wing_arc_end(wt, m_k, k, lay.kf_idx, lay.uwb_idx)
+
+                def wing_pos(m, wt=wt):
+                    return wt[m]
+            else:
+                other_key = K.pose_key(w_uav, k)
+                p_w_fold = pred[w_uav].position()
+
+                def wing_pos(m, w_uav=w_uav):
+                    return track[w_uav][int(lay.uwb_idx[m])]
+            r_c, var = FU.link_ranges(
+                r, uwb_here, lay.uwb_idx, ik, track[0], pred[0].position(), p_w_fold, wing_pos,
+                self.sensors.uwb_sigma_m,
+                None if self.extra_var is None else self.extra_var[i])
+            self.n_uwb_samples += len(r_c)
+            if self.merge_ranges:
+                r_c, var = FU.merge_gaussian(r_c, var)
+            for r_j, var_j in zip(r_c, var, strict=True):
+                add(FU.range_factor(k, other_key, r_j, self.range_noise(var_j), to_point=host),
+                    "uwb")
