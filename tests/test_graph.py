@@ -213,9 +213,9 @@ def test_wingman_error_chain_keeps_the_shared_covariance():
 
 
 def test_wingman_points_follow_the_shared_ecef_covariance_across_gaps(noise_free_ds):
-    """Through the builder: points in the tangent frame get the shared ECEF covariance rotated,
-    a gap of n keyframes is bridged with phi^n (in the ECEF-Cholesky normalisation), and a
-    NaN or non-positive-definite shared covariance adds no point."""
+    """The wingman-point builder: points in the tangent frame get the shared ECEF covariance
+    rotated, a gap of n keyframes is bridged with phi^n (in the ECEF-Cholesky normalisation),
+    and a NaN or non-positive-definite shared covariance adds no point."""
     R = model.TangentFrame(noise_free_ds.origin_lla).R_et
     kf_dt, tau = 1.0, GraphConfig().wingman_error_tau_s
     rng = np.random.default_rng(8)
