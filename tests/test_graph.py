@@ -16,7 +16,6 @@ from fgnav.graph import model
 from fgnav.graph.settings import GraphSensorSettings, sensor_settings
 from fgnav.graph.solver import GraphConfig, run_graph
 from fgnav.metrics import position_metrics
-from fgnav.metrics import position_metrics
 from fgnav.pipelines import RunContext, get
 from fgnav.rotations import quat_wxyz_to_dcm
 from fgnav.scenario import load_scenario

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from fgnav.measurements import Dataset
 from fgnav.graph import keys as K
 from fgnav.graph import model
 from fgnav.graph.settings import GraphSensorSettings
+from fgnav.measurements import Dataset
 
 __all__ = ["GnssNoise", "gnss_noise", "gnss_factors", "clock_bias_prior",
            "clock_state_prior", "clock_transition_factor", "clock_difference_factor"]

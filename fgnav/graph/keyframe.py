@@ -11,7 +11,6 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from fgnav.measurements import Dataset
 from fgnav.graph import factors_gnss as FG
 from fgnav.graph import factors_imu as FI
 from fgnav.graph import factors_uwb as FU
@@ -20,6 +19,7 @@ from fgnav.graph import model
 from fgnav.graph.config import GraphConfig
 from fgnav.graph.settings import GraphSensorSettings
 from fgnav.graph.store import FactorStore
+from fgnav.measurements import Dataset
 from fgnav.solution import Solution
 
 __all__ = ["KeyframeLayout", "KeyframeBuilder"]

@@ -25,7 +25,6 @@ from collections.abc import Callable
 import numpy as np
 
 from fgnav import geodesy
-from fgnav.measurements import Dataset
 from fgnav.graph import keys as K
 from fgnav.graph import model
 from fgnav.graph.backend_sliding import SlidingWindowBackend
@@ -42,6 +41,7 @@ from fgnav.graph.keyframe import KeyframeBuilder, KeyframeLayout
 from fgnav.graph.recovery import GraphFailure, solve_keyframe
 from fgnav.graph.settings import sensor_settings
 from fgnav.graph.store import FactorStore
+from fgnav.measurements import Dataset
 from fgnav.solution import Solution
 
 __all__ = ["GraphConfig", "GraphFailure", "GraphRun", "run_graph", "make_backend"]

@@ -74,7 +74,8 @@ def test_gnss_imu_and_clock_builders_vanish_at_truth(ds):
     for f, _ in factors:
         assert abs(f.unwhitenedError(vals)[0]) < 1e-4  # 0.1 mm, 0.1 mm/s
     assert FG.gnss_factors(ds, u, k, None, st, frame, noise, use_doppler=True) == []
-    step = FI.imu_step(u, k, ds.imu_accel_mps2[u], ds.imu_gyro_radps[u], ds.dt_imu, i0, i, st0.pose(),
+    step = FI.imu_step(u, k, ds.imu_accel_mps2[u], ds.imu_gyro_radps[u], ds.dt_imu, i0, i,
+                       st0.pose(),
                        st0.velocity(), gtsam.imuBias.ConstantBias(), frame=frame, sensors=sn,
                        integration_cov=1e-6, gauss_markov=False,
                        bias_phi=np.ones(6), track_at={i0 + 50})
@@ -101,7 +102,8 @@ def test_initial_priors_and_gauss_markov_bias_guess(ds):
                                                 K.bias_key(0, 0)]
     bias = gtsam.imuBias.ConstantBias(np.full(3, 0.02), np.full(3, 1e-5))
     phi = np.r_[np.full(3, 0.5), np.ones(3)]
-    step = FI.imu_step(0, 1, ds.imu_accel_mps2[0], ds.imu_gyro_radps[0], ds.dt_imu, 0, 100, st.pose(),
+    step = FI.imu_step(0, 1, ds.imu_accel_mps2[0], ds.imu_gyro_radps[0], ds.dt_imu, 0, 100,
+                       st.pose(),
                        st.velocity(), bias, frame=frame, sensors=sn, integration_cov=1e-6,
                        gauss_markov=True, bias_phi=phi, track_at=set())
     assert isinstance(step.factor, gtsam.ImuFactor)
