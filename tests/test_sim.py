@@ -178,8 +178,10 @@ def test_same_seed_same_data_other_seed_differs():
     a = simulate(load_scenario("quick", duration_s=20.0))
     b = simulate(load_scenario("quick", duration_s=20.0))
     c = simulate(load_scenario("quick", duration_s=20.0), seed=7)
-    for name, arr in a.arrays().items():
-        np.testing.assert_array_equal(arr, getattr(b, name), err_msg=name)
+    for name, arr in {**a.measurements(), **a.truth.arrays()}.items():
+        other = b.measurements().get(name, b.truth.arrays().get(name))
+        np.testing.assert_array_equal(arr, other, err_msg=name)
+    assert a.spec == b.spec
     assert not np.array_equal(a.imu_gyro_radps, c.imu_gyro_radps)
     assert not np.array_equal(a.uwb_range_m, c.uwb_range_m)
     assert c.scenario.seed == 7
