@@ -418,7 +418,8 @@ def test_oracle_mask_beats_raw_ranges_with_nlos(quick_ds_600):
     ds = quick_ds_600  # host on 3 satellites, NLOS episodes 40-60 m on 2-7 links
     wing = ekf.run_wingmen(ds)
     raw = ekf.run_cooperative(ds, wing)
-    oracle = ekf.run_cooperative(ds, wing, ranges=np.where(ds.truth.uwb_nlos, np.nan, ds.uwb_range_m))
+    oracle = ekf.run_cooperative(
+        ds, wing, ranges=np.where(ds.truth.uwb_nlos, np.nan, ds.uwb_range_m))
     assert oracle.info["n_uwb_skipped"] == int(ds.truth.uwb_nlos.sum())
     assert _rmse3d(oracle, ds) < 0.5 * _rmse3d(raw, ds)
     assert _rmse3d(oracle, ds) < 2.0
@@ -502,7 +503,8 @@ def test_range_processor_hook_and_solution_contract(quick_ds):
     W = ds.n_wingmen
     assert c.ranges_m.shape == (W,) and c.wing_ecef_m.shape == (W, 3)
     assert c.wing_cov_ecef_m2.shape == (W, 3, 3) and c.host_cov_ecef_pred_m2.shape == (3, 3)
-    assert c.t_s == pytest.approx(ds.t_uwb_s[25]) and c.host_prev_t_s == pytest.approx(ds.t_uwb_s[24])
+    assert c.t_s == pytest.approx(ds.t_uwb_s[25])
+    assert c.host_prev_t_s == pytest.approx(ds.t_uwb_s[24])
     np.testing.assert_allclose(c.host_prev_ecef_m, sol.ecef[24], atol=1e-6)
     np.testing.assert_array_equal(c.wing_ecef_m, np.stack([w.ecef[25] for w in wing]))
     assert c.n_sats == 8 and np.isnan(seen[0].host_prev_t_s)
@@ -568,7 +570,8 @@ def test_full_length_thesis_scenario(name):
     ds = simulate(load_scenario(name))
     wing = ekf.run_wingmen(ds)
     assert 1.5 < np.mean([_nees(w, ds) for w in wing]) < 6.0
-    oracle = ekf.run_cooperative(ds, wing, ranges=np.where(ds.truth.uwb_nlos, np.nan, ds.uwb_range_m))
+    oracle = ekf.run_cooperative(
+        ds, wing, ranges=np.where(ds.truth.uwb_nlos, np.nan, ds.uwb_range_m))
     assert 1.5 < _nees(oracle, ds) < 6.0
     assert _rmse3d(oracle, ds) < 1.0
     raw = ekf.run_cooperative(ds, wing)

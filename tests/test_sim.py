@@ -141,10 +141,12 @@ def test_pseudorange_and_rate_residuals_match_spec(quick_ds_600):
         rho = np.linalg.norm(los, axis=-1)
         v_e = np.einsum("eij,ej->ei", geodesy.R_en_from_lla(ds.truth.lla[u, idx]),
                         ds.truth.vel_enu_mps[u, idx])
-        rate = np.einsum("esk,esk->es", ds.gnss_sat_vel_ecef_mps - v_e[:, None], los / rho[..., None])
+        rate = np.einsum("esk,esk->es", ds.gnss_sat_vel_ecef_mps - v_e[:, None],
+                         los / rho[..., None])
         ok = ds.gnss_visible[u]
         res_pr.append((ds.gnss_pr_m[u] - rho - C_M_PER_S * ds.truth.clock_bias_s[u][:, None])[ok])
-        res_prr.append((ds.gnss_prr_mps[u] - rate - C_M_PER_S * ds.truth.clock_drift_s_per_s[u][:, None])[ok])
+        drift_mps = C_M_PER_S * ds.truth.clock_drift_s_per_s[u][:, None]
+        res_prr.append((ds.gnss_prr_mps[u] - rate - drift_mps)[ok])
     res_pr, res_prr = np.concatenate(res_pr), np.concatenate(res_prr)
     assert np.std(res_pr) == pytest.approx(3.0, rel=0.05)
     assert np.std(res_prr) == pytest.approx(0.03, rel=0.05)
