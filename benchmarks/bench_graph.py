@@ -2,7 +2,7 @@
 
 Prints, per graph pipeline, the time per iSAM2 update (mean, p95), the wall time and the
 real-time factor (simulated seconds per wall second), and the ratio of its time to the EKF's
-measured in the same run. Targets (issue 5): host-centric iSAM2 >= 100x real time, swarm >= 20x.
+measured in the same run. Targets: host-centric iSAM2 >= 100x real time, swarm >= 20x.
 
 Usage: ``python benchmarks/bench_graph.py [--duration S] [--pipelines a,b] [--swarm NAME]``.
 """

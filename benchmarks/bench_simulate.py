@@ -1,6 +1,6 @@
 """Time simulating the full thesis scenario (3600 s, 1 host + 9 wingmen, 100 Hz IMU).
 
-Usage: ``python benchmarks/bench_simulate.py [SCENARIO] [--write FILE.npz]``. Target (issue 2):
+Usage: ``python benchmarks/bench_simulate.py [SCENARIO] [--write FILE.npz]``. Target:
 under 30 s on the 2-core reference machine. Prints per-stage and total wall times.
 """
 

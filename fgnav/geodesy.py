@@ -180,7 +180,7 @@ def jacobian_ecef_wrt_lla(lla):
     """Jacobian d r_e / d (lat, lon, h) of :func:`lla_to_ecef`.
 
     This is the correct form of the conversion that thesis sec. 4.2 prints garbled (it swaps
-    sin/cos of latitude and longitude and has f^2 where e^2 belongs; DESIGN.md item 1). The
+    sin/cos of latitude and longitude and has f^2 where e^2 belongs; docs/design.md D1). The
     latitude column includes the derivative of R_N with latitude.
 
     Parameters

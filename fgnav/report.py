@@ -1,4 +1,4 @@
-"""Run reports: ``report.json`` (schema in README "report.json"), ``report.md`` and the
+"""Run reports: ``report.json`` (schema: docs/pipelines.md), ``report.md`` and the
 thesis-style tables printed by ``fgnav run``. Files are written atomically."""
 
 from __future__ import annotations

@@ -71,4 +71,4 @@ def test_nlos_processing_beats_raw_ranges(ctx_8sats, nlos):
     assert m["rmse_3d_m"] < 0.5 * none["rmse_3d_m"], (m["rmse_3d_m"], none["rmse_3d_m"])
     if nlos == "irwgh":
         s = nlos_scores(ds, proc.record)["rwgh_solves_per_epoch"]
-        assert s["max"] == 141  # improved RWGH, subsets from 4, n = 9 (DESIGN item 6)
+        assert s["max"] == 141  # improved RWGH, subsets from 4, n = 9 (docs/design.md D6)

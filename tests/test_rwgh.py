@@ -34,7 +34,7 @@ kernels = importlib.import_module("fgnav.nlos._rwgh_kernels")
 
 ATOL_EXACT_M = 1e-6  # 1 um: noise-free ranges must give the exact fix, far below UWB noise
 ATOL_INVARIANT_M = 1e-6  # 1 um: a rigid motion / relabelling changes only rounding (~1e-9 m)
-UWB_SD_M = 0.15  # thesis Table 4.1 (DESIGN.md item 3)
+UWB_SD_M = 0.15  # thesis Table 4.1 (docs/design.md D3)
 ESTIMATORS = [pytest.param(rwgh, id="classic"), pytest.param(improved_rwgh, id="improved")]
 
 
@@ -92,7 +92,7 @@ def test_prior_gate_constant_is_the_chi_square_quantile():
     [(9, 3, 466, 105), (9, 4, 382, 141), (7, 4, 64, 41), (6, 5, 7, 7), (4, 4, 1, 1)],
 )
 def test_solve_count_formulas(m, s, classic, improved):
-    # DESIGN.md items 6-7: 466 / 105 (s = 3) and 382 / 141 (s = 4) for 9 anchors.
+    # docs/design.md D7: 466 / 105 (s = 3) and 382 / 141 (s = 4) for 9 anchors.
     assert classic_solve_count(m, s) == classic == sum(math.comb(m, k) for k in range(s, m + 1))
     assert improved_solve_count(m, s) == improved
     assert improved == math.comb(m, s) + sum(m - i + 1 for i in range(s + 1, m + 1))
@@ -220,7 +220,7 @@ def test_prior_gate_removes_mirror_failures(biased_errors):
 
 
 def test_min_subset_3_is_arbitrary_in_3d(biased_errors):
-    # DESIGN.md item 6: triples fit exactly, so the "minimum residual triple" is arbitrary.
+    # docs/design.md D6: triples fit exactly, so the "minimum residual triple" is arbitrary.
     assert np.median(biased_errors["improved_s3"]) > 10.0 * np.median(biased_errors["improved"])
 
 

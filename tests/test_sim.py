@@ -14,7 +14,7 @@ from fgnav.sim.trajectory import make_swarm_path, min_volume_ratio
 
 
 def test_noise_free_imu_reproduces_truth_600s():
-    """Ideal IMU through fgnav.ins from the true initial state stays on truth (issue item 4)."""
+    """Ideal IMU through fgnav.ins from the true initial state stays on truth."""
     ds = simulate(load_scenario("quick", ["imu.noise_free=true"], duration_s=600.0))
     for u in (0, 5):
         C0 = quat_wxyz_to_dcm(ds.truth.quat_nb[u, 0])

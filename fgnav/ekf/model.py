@@ -6,7 +6,7 @@ continuous-time error dynamics, the discretisation, the measurement rows), so th
 (:func:`pseudorange_model`, :func:`range_model`, :func:`gnss_rows`, ...) are the public,
 allocation-friendly face of the kernels.
 
-Error state (20 states, DESIGN.md "Where the thesis needs care" item 2)
+Error state (20 states, docs/design.md D2)
 ------------------------------------------------------------------------
 Every error state is *estimate minus truth*; the closed-loop feedback subtracts it.
 
@@ -536,7 +536,7 @@ def _range_row(r_e, J, r_wing, h):
     """Predicted host-wingman range [m], LOS unit vector e = (r_host - r_wing)/rho and the row.
 
     Thesis sec. 4.2: ``rho_hat = |r_host - r_wing|``, row ``e^T J`` on the position errors (the
-    correct geodetic -> ECEF Jacobian, DESIGN.md item 1). Returns (rho_hat, e); ``h`` (20,)
+    correct geodetic -> ECEF Jacobian, docs/design.md D1). Returns (rho_hat, e); ``h`` (20,)
     is overwritten.
     """
     e = np.empty(3)

@@ -107,7 +107,7 @@ class NlosDetector:
             nlos = bool(level > lam)
             hist = self._hist[i]
             if self.state[i]:
-                # Held through the event by the level test alone (DESIGN item 4); an offset
+                # Held through the event by the level test alone (docs/design.md D4); an offset
                 # that lasts longer than max_hold_s is taken as a new LOS level.
                 if nlos and dT > cfg.max_hold_s:
                     self.ref[i] = r[i]

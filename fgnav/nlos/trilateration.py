@@ -23,7 +23,7 @@ Residuals ``R`` are mean squared range residuals in m^2. Every result is equivar
 motion of the frame (rotation + translation of anchors and prior) and invariant under a
 permutation of the anchors, to rounding (see "Ordering and ties" below).
 
-Subset solution and residual (thesis sec. 6.1-6.2, corrected per DESIGN.md items 6-7)
+Subset solution and residual (thesis sec. 6.1-6.2, corrected as in docs/design.md D6 and D7)
 ------------------------------------------------------------------------------------
 For a subset ``S_k`` the position ``X_k`` minimises ``sum_{i in S_k} (d_i - ||X - P_i||)^2``
 (unweighted: every UWB link has the same noise sd).
@@ -50,11 +50,11 @@ same RMSE. The all-anchor fix gets 50 iterations and :func:`trilaterate` 500 (a
 least-squares fix with biased ranges can converge with a ratio of ~0.97).
 
 The residual is a sum of squares (thesis sec. 6.2 sums signed differences, which can be
-negative; DESIGN.md item 7), normalised by the subset size as in Chen (1999)::
+negative; docs/design.md D7), normalised by the subset size as in Chen (1999)::
 
     R_k = sum_{i in S_k} (d_i - ||X_k - P_i||)^2 / |S_k|        [m^2]
 
-Why ``min_subset = 4`` by default (DESIGN.md item 6)
+Why ``min_subset = 4`` by default (docs/design.md D6)
 ----------------------------------------------------
 In 3D a 3-subset is fitted exactly: ``R_k ~ 0`` whether or not it holds an NLOS range, so the
 "minimum residual triple" of thesis sec. 6.3 is arbitrary and its weight ``1/R^p`` is unbounded.
@@ -155,7 +155,7 @@ caches them on disk).
 References
 ----------
 Chen, P.-C. (1999). A non-line-of-sight error mitigation algorithm in location estimation.
-*IEEE WCNC 1999*, pp. 316-320. Thesis: ``seed/000_b5d353c0c52e93ef.txt``, sections 6.1-6.4.
+*IEEE WCNC 1999*, pp. 316-320. Thesis: sections 6.1-6.4.
 """
 
 from __future__ import annotations
@@ -517,7 +517,7 @@ def _finish(pb, rows, subsets, n_solves, exponent):
 # Public estimators
 # --------------------------------------------------------------------------------------------
 def rwgh(anchors, ranges, prior=None, prior_sigma=None, *, min_subset=4, max_gdop=DEFAULT_MAX_GDOP):
-    """Classic residual weighting (Chen 1999; thesis sec. 6.2, corrected per DESIGN.md 6-7).
+    """Classic residual weighting (Chen 1999; thesis sec. 6.2, corrected: docs/design.md D6).
 
     Solves every subset of ``>= min_subset`` valid anchors and returns the weighted mean of the
     fixes, ``X = sum_k X_k / R_k / sum_k 1 / R_k`` with ``R_k`` the mean squared range residual
@@ -579,7 +579,7 @@ def improved_rwgh(
     min_subset=4,
     max_gdop=DEFAULT_MAX_GDOP,
 ):
-    """Improved RWGH by the minimum-residual criterion (thesis sec. 6.3, per DESIGN.md 6-7).
+    """Improved RWGH by the minimum-residual criterion (thesis sec. 6.3, docs/design.md D6).
 
     1. Solve all ``C(m, s)`` subsets of size ``s = min_subset``; keep the one with the smallest
        residual as ``B_s`` and record ``X_s, R_s``.

@@ -59,7 +59,7 @@ class ImuErrors:
 
 
 def imu_errors(cfg: ImuConfig, n: int, rng: np.random.Generator) -> ImuErrors:
-    """Draw the error series of one IMU over ``n`` samples (thesis Table 4.1, DESIGN item 3).
+    """Draw the error series of one IMU over ``n`` samples (thesis Table 4.1; docs/design.md D3).
 
     * gyro constant drift: N(0, sd^2) per axis, constant over the run;
     * gyro first-order Markov drift with the stated steady-state sd and correlation time;
@@ -141,7 +141,7 @@ def transmit_corrected(sat_fn, t_rx_s, r_rx_e):
 
     Iterates tau = |r_sat(t - tau) - r_rx| / c three times (converges to < 1 um), then applies
     the Sagnac rotation by omega_ie tau (what a receiver front end hands to the navigation
-    filter; DESIGN.md "Frames and time").
+    filter; docs/design.md#pseudoranges-rates-and-receiver-clock).
 
     Parameters
     ----------
@@ -262,7 +262,7 @@ def clock_states(cfg: GnssConfig, n_uavs: int, n_epochs: int, dt_s: float, rng):
 
 
 def nlos_episodes(cfg: UwbConfig, t_s: np.ndarray, n_links: int, rng):
-    """NLOS mask and error of every link (DESIGN.md, thesis sec. 7.1).
+    """NLOS mask and error of every link (thesis sec. 7.1; docs/design.md, "UWB ranges").
 
     Episodes follow each other separated by LOS gaps drawn from ``nlos_gap_s`` (the run starts
     with a gap). An episode picks ``m`` distinct links (``m`` uniform on the inclusive

@@ -165,7 +165,7 @@ def make_swarm_path(scenario: Scenario, rng: np.random.Generator) -> SwarmPath:
     azimuth spread evenly around the host (+/- 0.3 slot jitter) and an elevation of alternating
     sign with magnitude drawn from ``swarm.elevation_deg``. It is redrawn (up to 2000 times)
     until every host+3-wingman tetrahedron keeps a normalised volume of at least
-    ``swarm.min_volume_ratio`` over the whole run (DESIGN.md item 6: no wingman triple coplanar
+    ``swarm.min_volume_ratio`` over the whole run (docs/design.md D13: no wingman triple coplanar
     with the host).
     """
     tr, sw = scenario.trajectory, scenario.swarm
