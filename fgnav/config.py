@@ -243,7 +243,8 @@ class GraphSection:
 def _check_instance(section, prefix: str) -> None:
     """Validate a section built directly in Python (not through :func:`build_section`)."""
     for f in fields(section):
-        _coerce(prefix + f.name, getattr(section, f.name), f)
+        if "doc" in f.metadata:  # subclasses may add fields that are not configuration keys
+            _coerce(prefix + f.name, getattr(section, f.name), f)
 
 
 ESTIMATOR_SECTIONS = {"ekf": EkfConfig, "nlos": NlosConfig, "graph": GraphSection}

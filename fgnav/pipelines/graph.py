@@ -35,23 +35,9 @@ GRAPH_ESTIMATORS = {
 
 def graph_config(ctx: RunContext, solver: str, h: NlosHandling) -> GraphConfig:
     """The solver configuration of one graph pipeline from the ``[graph]`` section."""
-    g = ctx.config.graph
-    return GraphConfig(
-        keyframe_hz=g.keyframe_hz,
-        solver=solver,
-        batch_optimizer=h.optimizer,
-        fixed_lag_s=g.fixed_lag_s,
-        window_s=g.window_s,
-        factorization=g.factorization,
-        relinearize_skip=g.relinearize_skip,
-        relinearize_threshold=g.relinearize_threshold,
-        kernel=h.kernel,
-        kernel_width=g.kernel_width,
-        clock_model=g.clock_model,
-        clock_sd_floor_s=g.clock_sd_floor_s,
-        imu_bias_model=g.imu_bias_model,
-        wingman_error_tau_s=ctx.config.ekf.wingman_error_tau_s,
-    )
+    return GraphConfig.from_section(
+        ctx.config.graph, solver=solver, batch_optimizer=h.optimizer, kernel=h.kernel,
+        wingman_error_tau_s=ctx.config.ekf.wingman_error_tau_s)
 
 
 def _runner(estimator: str, h: NlosHandling):
