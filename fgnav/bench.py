@@ -362,8 +362,8 @@ def format_summary(doc: dict) -> str:
 def main_bench(args) -> int:
     """``fgnav bench``: write ``bench.json`` and print the summary."""
     from fgnav.cli import _load, _stderr_progress
+    from fgnav.jsonio import jsonable
     from fgnav.pipelines import resolve_names
-    from fgnav.sweep import jsonable
 
     say = _stderr_progress(not args.quiet)
     scenario = _load(args)  # default thesis_8sats

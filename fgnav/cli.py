@@ -100,9 +100,11 @@ def cmd_run(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from fgnav.sweep import main_sweep
+    from fgnav.sweep import run_sweep
 
-    return main_sweep(args)
+    return run_sweep(args.grid, workers=args.workers, scheduler=args.scheduler, out=args.out,
+                     retry_failed=args.retry_failed, figures=args.figures,
+                     progress=not args.quiet)
 
 
 def cmd_bench(args) -> int:

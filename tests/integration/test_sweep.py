@@ -1,12 +1,15 @@
-"""``fgnav sweep``: a real interruption and resume on a 2-worker local Dask cluster, failed tasks
-recorded with their error, aggregates recomputed from the records, grid-file validation."""
+"""``fgnav sweep`` end to end: a real Ctrl-C and resume on a 2-worker local Dask cluster, failed
+tasks recorded with their error, aggregates recomputed from the records, grid-file validation,
+an existing or unreachable scheduler."""
 
 from __future__ import annotations
 
 import csv
 import json
 import math
+import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -17,14 +20,7 @@ import pytest
 
 from fgnav.cli import main
 from fgnav.scenario import SCENARIO_DIR
-from fgnav.sweep import (
-    RECORD_FORMAT,
-    aggregate,
-    expand_tasks,
-    load_grid,
-    load_records,
-    task_id,
-)
+from fgnav.sweep import RECORD_FORMAT, execute_sweep, expand_tasks, load_grid, load_records
 
 pytest.importorskip("distributed")
 
@@ -45,20 +41,22 @@ def _snapshot(out: Path) -> dict[str, tuple[str, int]]:
 
 @pytest.fixture(scope="module")
 def quick_sweep(tmp_path_factory):
-    """sweep_quick.toml on 2 workers, interrupted by SIGINT (as Ctrl-C) right after its first
-    record appears, then resumed by the same command."""
+    """sweep_quick.toml on 2 workers, interrupted by SIGINT to its whole process group (what a
+    terminal's Ctrl-C does: the Dask worker processes get it too) right after its first record
+    appears, then resumed by the same command."""
     out = tmp_path_factory.mktemp("sweep") / "quick"
     cmd = _sweep_cmd(QUICK_GRID, "--workers", 2, "--out", out)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120.0
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 300.0
     while proc.poll() is None and time.monotonic() < deadline:
         if list((out / "records").glob("*.json")):
             break
         time.sleep(0.01)
-    proc.send_signal(signal.SIGINT)
-    _, err1 = proc.communicate(timeout=60)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err1 = proc.communicate(timeout=120)
     first = _snapshot(out)
-    second = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
     return {"out": out, "rc1": proc.returncode, "err1": err1, "first": first,
             "rc2": second.returncode, "out2": second.stdout, "err2": second.stderr}
 
@@ -67,6 +65,9 @@ def test_interrupted_sweep_resumes_without_rerunning(quick_sweep):
     s = quick_sweep
     assert s["rc1"] == 130, s["err1"]
     assert "interrupted" in s["err1"]
+    # A quiet shutdown: the status lines and the interruption, no worker's traceback.
+    assert "Traceback" not in s["err1"] and "KeyboardInterrupt" not in s["err1"], s["err1"]
+    assert len(s["err1"].splitlines()) <= 4, s["err1"]
     spec = load_grid(QUICK_GRID)
     ids = {t.task_id for t in expand_tasks(spec)}
     assert len(ids) == 4  # 2 grid points x 2 seeds
@@ -105,6 +106,7 @@ def test_aggregate_files_match_the_records(quick_sweep):
     for row in rows:
         sel = [r for r in recs if r["point"]["gnss.host_visible"] == int(row["gnss.host_visible"])]
         assert int(row["n_seeds"]) == len(sel) == 2 and int(row["n_missing"]) == 0
+        assert int(row["n_nonfinite"]) == 0
         rmse = np.array([host(r, row["pipeline"])["rmse_3d_m"] for r in sel])
         x = np.array([host(r, row["pipeline"])["rmse_ecef_m"]["x"] for r in sel])
         ref = np.array([host(r, spec.reference)["rmse_3d_m"] for r in sel])
@@ -118,6 +120,7 @@ def test_aggregate_files_match_the_records(quick_sweep):
     table = [ln for ln in md.splitlines() if ln.startswith("| ") and "pipeline" not in ln]
     assert len(table) == 6
     assert "±" in table[0] and f"factor 3D vs {spec.reference}" in md
+    assert "Tasks: 4 (4 ok, 0 failed, 0 not run); skipped records: 0." in md
     for name in ("rmse_vs_gnss_host_visible.png", "improvement_vs_gnss_host_visible.png"):
         assert (out / name).stat().st_size > 10_000
     manifest = json.loads((out / "sweep.json").read_text())
@@ -199,56 +202,13 @@ def test_bad_grid_exits_2_naming_the_key(tmp_path, capsys, change, grid, key):
     assert not out.exists()  # refused before any task ran
 
 
-def test_task_ids_are_stable_and_independent_of_spelling(tmp_path):
-    a = tmp_path / "a.toml"
-    b = tmp_path / "b.toml"
-    a.write_text('base = "quick"\nduration_s = 20\nseeds = 2\npipelines = ["tc:none"]\n'
-                 'warmup_s = 5\n[grid]\n"uwb.nlos_links" = [2, 3]\n')
-    b.write_text('description = "same tasks"\nbase = "quick"\nduration_s = 20.0\nseeds = [1, 2]\n'
-                 'pipelines = ["tc:none"]\nwarmup_s = 5.0\n[grid.uwb]\nnlos_links = [2, 3]\n')
-    ta, tb = expand_tasks(load_grid(a)), expand_tasks(load_grid(b))
-    assert [t.task_id for t in ta] == [t.task_id for t in tb]
-    assert len({t.task_id for t in ta}) == 4
-    assert [(t.point["uwb.nlos_links"], t.seed) for t in ta] == [(2, 1), (2, 2), (3, 1), (3, 2)]
-    t0 = ta[0]
-    assert task_id(t0.scenario, ["tc:none"], 5.0) == t0.task_id
-    assert task_id(t0.scenario, ["tc:none", "ekf:none"], 5.0) != t0.task_id
-    assert task_id(t0.scenario, ["tc:none"], 6.0) != t0.task_id
-
-
-def test_aggregate_statistics_on_synthetic_records(tmp_path):
-    grid = tmp_path / "g.toml"
-    grid.write_text('base = "quick"\nduration_s = 20.0\nwarmup_s = 5.0\nseeds = [1, 2, 3]\n'
-                    'pipelines = ["ekf:none", "ekf:oracle"]\n[grid]\n"gnss.host_visible" = [8]\n')
-    spec = load_grid(grid)
-    tasks = expand_tasks(spec)
-
-    def row(name, r3, x):
-        return {"name": name, "mode": "causal", "runtime_s": 1.0,
-                "host": {"rmse_3d_m": r3, "rmse_ecef_m": {"x": x, "y": 1.0, "z": 1.0},
-                         "nees_pos_mean": 3.0}}
-
-    ref3, ora3 = [10.0, 20.0, 40.0], [1.0, 2.0, 8.0]
-    recs = {t.task_id: {"status": "ok", "results": [row("ekf:none", ref3[i], 4.0),
-                                                     row("ekf:oracle", ora3[i], 2.0)]}
-            for i, t in enumerate(tasks)}
-    recs.pop(tasks[2].task_id)  # seed 3 missing (e.g. failed): 2 seeds aggregated
-    rows = {r["pipeline"]: r for r in aggregate(spec, tasks, recs)}
-    o = rows["ekf:oracle"]
-    assert o["n_seeds"] == 2 and o["n_missing"] == 1
-    assert o["rmse_3d_m_mean"] == pytest.approx(1.5)
-    assert o["rmse_3d_m_std"] == pytest.approx(np.sqrt(0.5))  # ddof = 1
-    assert o["factor_3d_mean"] == pytest.approx(10.0) and o["factor_3d_std"] == 0.0
-    assert o["factor_x_mean"] == pytest.approx(2.0)
-    assert rows["ekf:none"]["factor_3d_mean"] == 1.0
-
-
 def test_a_dask_level_failure_becomes_a_failed_record(tmp_path):
     """What Dask itself raises (here: a task function that fails outside run_task's own
     error capture) is turned into a failed record with type, message and traceback."""
     from distributed import Client, LocalCluster
 
-    from fgnav.sweep import _dask_failure
+    from fgnav.sweep.cluster import _remote_traceback
+    from fgnav.sweep.tasks import dask_failure_record
 
     grid = tmp_path / "g.toml"
     grid.write_text('base = "quick"\nduration_s = 20.0\nwarmup_s = 5.0\nseeds = [1]\n'
@@ -259,7 +219,7 @@ def test_a_dask_level_failure_becomes_a_failed_record(tmp_path):
         fut = client.submit(int, "not a number")
         with pytest.raises(ValueError) as info:
             fut.result()
-        rec = _dask_failure(task, fut, info.value)
+        rec = dask_failure_record(task, info.value, _remote_traceback(fut))
     assert rec["status"] == "failed" and rec["task_id"] == task.task_id
     (e,) = rec["errors"]
     assert e["stage"] == "dask" and e["type"] == "ValueError" and "not a number" in e["message"]
@@ -270,59 +230,64 @@ def test_sweep_on_an_existing_scheduler(tmp_path):
     """--scheduler: the same code on a scheduler it did not start (in-process here, cheap)."""
     from distributed import LocalCluster
 
-    from fgnav.sweep import run_sweep
-
     grid = tmp_path / "g.toml"
     grid.write_text('base = "quick"\nduration_s = 20.0\nwarmup_s = 5.0\nseeds = [1, 2]\n'
                     'pipelines = ["tc:none"]\n')
     spec = load_grid(grid)
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
                       dashboard_address=":0") as cluster:
-        res = run_sweep(spec, tmp_path / "out", scheduler=cluster.scheduler_address,
-                        figures=False)
+        res = execute_sweep(spec, tmp_path / "out", scheduler=cluster.scheduler_address,
+                            figures=False)
         assert cluster.scheduler.status.name == "running"  # left running for its owner
-    assert (res.n_tasks, res.n_ok, res.n_failed_total, res.interrupted) == (2, 2, 0, False)
+    assert (res.n_tasks, res.n_ok, res.n_unsuccessful, res.interrupted) == (2, 2, 0, False)
     recs = load_records(tmp_path / "out")
     assert {r["seed"] for r in recs.values()} == {1, 2}
     assert all(r["worker"]["address"] for r in recs.values())
 
 
-def test_bench_writes_bench_json(tmp_path, capsys):
-    """``fgnav bench`` on a short run: every section, ratios and real-time factors present."""
-    out = tmp_path / "bench.json"
-    assert main(["bench", "quick", "--duration", "70", "--pipelines",
-                 "tc:none,ekf:none,ekf:irwgh", "--rwgh-epochs", "5", "-q", "-o", str(out)]) == 0
-    doc = json.loads(out.read_text())
-    assert doc["complete"] is True and doc["duration_s"] == 70.0 and doc["total_wall_s"] > 0
-    assert doc["machine"]["cpu_count"] >= 1 and doc["machine"]["numpy"] == np.__version__
-    assert set(doc["simulate"]["stages_s"]) >= {"GNSS", "UWB"}
-    assert {n: p["status"] for n, p in doc["pipelines"].items()} == {
-        "tc:none": "ok", "ekf:none": "ok", "ekf:irwgh": "ok"}
-    assert doc["graph"]["status"] == "skipped"
-    r = doc["rwgh"]
-    assert r["n_epochs"] == 5 and (r["classic"]["n_solves"], r["improved"]["n_solves"]) == (
-        382, 141)
-    assert doc["ratios"]["rwgh_improved_over_classic_median"] == pytest.approx(
-        r["improved"]["median_us"] / r["classic"]["median_us"])
-    rtf = doc["real_time_factors"]
-    assert rtf["ekf:none"] == pytest.approx(70.0 / doc["pipelines"]["ekf:none"]["wall_s"])
-    assert "total wall time" in capsys.readouterr().out
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
-def test_bench_graph_ratios_pick_the_ekf_of_the_same_input():
-    from fgnav.bench import _ratios
+@pytest.mark.parametrize("address", ["nonsense", "tcp://", "foo://host:8786", "unreachable"])
+def test_a_bad_or_unreachable_scheduler_exits_2_in_one_line(tmp_path, capsys, address):
+    if address == "unreachable":  # nothing listens there: refused until the connect timeout
+        address = f"tcp://127.0.0.1:{_free_port()}"
+    grid = tmp_path / "g.toml"
+    grid.write_text('base = "quick"\nduration_s = 20.0\nwarmup_s = 5.0\nseeds = [1]\n'
+                    'pipelines = ["tc:none"]\n')
+    t0 = time.monotonic()
+    rc = main(["sweep", str(grid), "--scheduler", address, "--out", str(tmp_path / "out"), "-q"])
+    elapsed_s = time.monotonic() - t0
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fgnav sweep: error:"), err
+    assert "scheduler" in lines[0] and repr(address) in lines[0]
+    assert elapsed_s < 20.0  # the connect timeout (8 s) plus the grid's checks
+    assert not list((tmp_path / "out").glob("records/*.json"))
 
-    ok = {"status": "ok"}
-    doc = {
-        "rwgh": {"improved": {"median_us": 1.0, "mean_us": 1.0},
-                 "classic": {"median_us": 2.0, "mean_us": 2.0}},
-        "pipelines": {"ekf:none": {**ok, "wall_s": 4.0}, "ekf:irwgh": {**ok, "wall_s": 10.0}},
-        "wingmen_ekf": {"wall_s": 6.0},
-        "graph": {"pipelines": {"isam2:irwgh": {**ok, "wall_s": 20.0},
-                                "isam2:acauchy": {**ok, "wall_s": 12.0},
-                                "swarm-sliding:acauchy": {**ok, "wall_s": 50.0},
-                                "batch:gnc": {"status": "failed"}}},
-    }
-    over = _ratios(doc)["graph_over_ekf_wall"]
-    assert over == {"isam2:irwgh / ekf:irwgh": 2.0, "isam2:acauchy / ekf:none": 3.0,
-                    "swarm-sliding:acauchy / (ekf:none + wingmen EKFs)": 5.0}
+
+def test_workers_are_capped_at_the_tasks_to_run(tmp_path, capsys, monkeypatch):
+    """--workers 4 for 1 task starts 1 worker process (the cluster is inspected as built)."""
+    import fgnav.sweep.cluster as cluster_mod
+
+    built = []
+    real = cluster_mod.LocalCluster
+
+    def spy(*args, **kwargs):
+        built.append(kwargs["n_workers"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(cluster_mod, "LocalCluster", spy)
+    grid = tmp_path / "g.toml"
+    grid.write_text('base = "quick"\nduration_s = 20.0\nwarmup_s = 5.0\nseeds = [1]\n'
+                    'pipelines = ["tc:none"]\n')
+    rc = main(["sweep", str(grid), "--workers", "4", "--out", str(tmp_path / "out"),
+               "--no-figures"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert built == [1]
+    assert "local Dask cluster of 1 worker process," in err

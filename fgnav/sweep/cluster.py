@@ -1,0 +1,182 @@
+"""Running sweep tasks on Dask distributed: a local process cluster or a running scheduler.
+
+:func:`run_on_dask` submits :func:`fgnav.sweep.tasks.run_task` for every task and hands each
+record to a callback on the client, as the tasks complete. An interrupt (``KeyboardInterrupt``)
+cancels what has not finished and shuts the cluster down without the workers' tracebacks: the
+worker processes of the local cluster ignore SIGINT (:func:`dask_setup`, run in each worker as
+it starts), so a Ctrl-C sent to the whole process group (a terminal's Ctrl-C) stops only the
+client, which then stops the workers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import sys
+import threading
+import traceback
+from collections.abc import Callable, Iterator
+
+from distributed import Client, LocalCluster, as_completed
+from tqdm import tqdm
+
+from fgnav.sweep.grid import Task
+from fgnav.sweep.tasks import dask_failure_record, run_task
+
+__all__ = ["SchedulerError", "CONNECT_TIMEOUT_S", "default_workers", "local_workers",
+           "dask_client", "run_on_dask", "dask_setup"]
+
+CONNECT_TIMEOUT_S = 8.0
+"""How long to try to reach a scheduler given by address [s]."""
+
+
+class SchedulerError(RuntimeError):
+    """The Dask scheduler given by address is malformed, unreachable or not a scheduler."""
+
+
+def default_workers() -> int:
+    """The CPUs this process may run on (at least 1)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def local_workers(requested: int | None, n_tasks: int) -> int:
+    """Worker processes of a local cluster for ``n_tasks`` tasks: ``requested`` (default
+    :func:`default_workers`), never more than the tasks, at least 1."""
+    n = default_workers() if requested is None else int(requested)
+    if n < 1:
+        raise ValueError(f"workers must be >= 1, got {requested}")
+    return max(1, min(n, n_tasks))
+
+
+def dask_setup(worker) -> None:
+    """Worker preload of the local cluster: ignore SIGINT in the worker process.
+
+    Dask calls it in each worker process of the local cluster as the worker starts (the
+    cluster's ``preload`` names this module). The client handles a Ctrl-C and stops the
+    workers; without this, every worker would also print its own KeyboardInterrupt.
+    """
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _connect(scheduler: str, timeout_s: float) -> Client:
+    try:
+        return Client(scheduler, timeout=timeout_s)
+    except (OSError, TimeoutError) as exc:
+        raise SchedulerError(f"cannot reach the Dask scheduler {scheduler!r}: {exc}") from None
+    except ValueError as exc:
+        raise SchedulerError(f"bad Dask scheduler address {scheduler!r}: {exc}") from None
+    except Exception as exc:  # something answered, but not a Dask scheduler
+        raise SchedulerError(f"cannot talk to a Dask scheduler at {scheduler!r}"
+                             f" ({type(exc).__name__}: {exc})") from None
+
+
+@contextlib.contextmanager
+def dask_client(workers: int = 1, scheduler: str | None = None, *,
+                connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[Client]:
+    """A ``distributed.Client`` on a running scheduler, or on a new local process cluster.
+
+    Parameters
+    ----------
+    workers : int
+        Worker processes of the local cluster (one thread each); ignored with ``scheduler``.
+    scheduler : str, optional
+        Address of a running scheduler (``tcp://host:8786``); it is left running.
+    connect_timeout_s : float
+        How long to try to reach ``scheduler`` [s].
+
+    Raises
+    ------
+    SchedulerError
+        ``scheduler`` is malformed, unreachable within ``connect_timeout_s`` or not a Dask
+        scheduler.
+    """
+    with contextlib.ExitStack() as stack:
+        if scheduler:
+            client = stack.enter_context(_connect(scheduler, connect_timeout_s))
+        else:
+            # Worker warnings (an event loop blocked by a long numba call) are noise for a
+            # user: task failures reach the records. The dashboard takes a free port.
+            cluster = stack.enter_context(LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                silence_logs=logging.ERROR, preload=[__name__]))
+            client = stack.enter_context(Client(cluster))
+        yield client
+
+
+def _remote_traceback(fut) -> str:
+    try:
+        tb = fut.traceback()
+    except (Exception, asyncio.CancelledError):  # cancelled or lost: nothing to fetch
+        return ""
+    return "".join(traceback.format_tb(tb)) if tb is not None else ""
+
+
+def _describe(client: Client, scheduler: str | None, workers: int) -> str:
+    if scheduler:
+        n = len(client.scheduler_info().get("workers", {}))
+        where = f"Dask scheduler {client.scheduler.address} ({n} workers now"
+        where += "; tasks wait for workers)" if n == 0 else ")"
+    else:
+        where = (f"local Dask cluster of {workers} worker process{'es' if workers > 1 else ''},"
+                 f" scheduler {client.scheduler.address}")
+    return f"{where}, dashboard {client.dashboard_link}"
+
+
+def run_on_dask(tasks: list[Task], on_record: Callable[[Task, dict], str | None], *,
+                workers: int | None = None, scheduler: str | None = None,
+                progress: bool = False, say: Callable[[str], None] | None = None) -> None:
+    """Run every task on Dask; ``on_record(task, record)`` on the client as each completes.
+
+    Parameters
+    ----------
+    tasks : list of Task
+        Must not be empty.
+    on_record : callable(Task, dict) -> str or None
+        Called in completion order with the record of :func:`fgnav.sweep.tasks.run_task`, or
+        of :func:`fgnav.sweep.tasks.dask_failure_record` when Dask itself failed the task. A
+        returned string is printed on stderr (above the progress bar).
+    workers : int, optional
+        Requested worker processes of a local cluster, capped by :func:`local_workers`.
+    scheduler : str, optional
+        Address of a running scheduler instead of a local cluster.
+    progress : bool
+        tqdm bar on stderr.
+    say : callable(str), optional
+        Status messages.
+
+    Raises
+    ------
+    KeyboardInterrupt
+        After cancelling the unfinished tasks; the records handed over so far stand.
+    SchedulerError
+        See :func:`dask_client`.
+    """
+    say = say or (lambda _msg: None)
+    n_workers = local_workers(workers, len(tasks))
+    with tqdm(total=len(tasks), desc="sweep", unit="task", disable=not progress,
+              file=sys.stderr) as bar, dask_client(n_workers, scheduler) as client:
+        say(_describe(client, scheduler, n_workers))
+        futures = {client.submit(run_task, t.params(), key=f"fgnav-sweep-{t.task_id}",
+                                 pure=False): t for t in tasks}
+        try:
+            for fut in as_completed(list(futures)):
+                t = futures.pop(fut)
+                try:
+                    rec = fut.result()
+                except (Exception, asyncio.CancelledError) as exc:  # Dask's own failure
+                    rec = dask_failure_record(t, exc, _remote_traceback(fut))
+                message = on_record(t, rec)
+                fut.release()
+                if message:
+                    bar.write(message, file=sys.stderr)
+                bar.update()
+        except KeyboardInterrupt:
+            client.cancel(list(futures))
+            raise
