@@ -59,7 +59,8 @@ def dask_setup(worker) -> None:
 
     Dask calls it in each worker process of the local cluster as the worker starts (the
     cluster's ``preload`` names this module). The client handles a Ctrl-C and stops the
-    workers; without this, every worker would also print its own KeyboardInterrupt.
+    workers; without this, every worker would also print its own KeyboardInterrupt. A
+    Ctrl-C while a worker process is still starting, before this runs, still reaches it.
     """
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)

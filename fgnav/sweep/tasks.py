@@ -21,7 +21,7 @@ from distributed import get_worker
 
 from fgnav import __version__
 from fgnav.experiment import build_report
-from fgnav.jsonio import write_json
+from fgnav.jsonio import jsonable, write_json
 from fgnav.pipelines import RunContext, get
 from fgnav.scenario import scenario_from_dict
 from fgnav.sim import simulate
@@ -111,7 +111,7 @@ def run_task(params: dict) -> dict:
             except Exception as exc:  # one pipeline's failure keeps the others' rows
                 rec["errors"].append(_error_entry(exc, "pipeline", name))
         try:
-            rec["results"] = build_report(ds, results, ctx)["pipelines"]
+            rec["results"] = jsonable(build_report(ds, results, ctx)["pipelines"])
         except Exception as exc:
             rec["errors"].append(_error_entry(exc, "metrics", None))
         rec["timings_s"]["pipelines"] = time.perf_counter() - t0
