@@ -52,7 +52,7 @@ from fgnav.pipelines import RunContext, catalogue, get
 from fgnav.report import write_atomic
 from fgnav.scenario import load_scenario, scenario_to_dict
 from fgnav.sim import simulate
-from fgnav.sweep import jsonable
+from fgnav.jsonio import jsonable
 
 __all__ = ["machine_info", "time_rwgh", "default_pipelines", "run_bench", "format_summary",
            "bench_to_file"]
