@@ -46,13 +46,13 @@ import numpy as np
 import scipy
 
 from fgnav import __version__
+from fgnav.jsonio import jsonable
 from fgnav.metrics import position_metrics
 from fgnav.nlos import improved_rwgh, rwgh
 from fgnav.pipelines import RunContext, catalogue, get
 from fgnav.report import write_atomic
 from fgnav.scenario import load_scenario, scenario_to_dict
 from fgnav.sim import simulate
-from fgnav.jsonio import jsonable
 
 __all__ = ["machine_info", "time_rwgh", "default_pipelines", "run_bench", "format_summary",
            "bench_to_file"]
