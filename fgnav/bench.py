@@ -32,7 +32,6 @@ graph benchmark that is killed loses nothing already measured), and ``true`` at 
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import sys
@@ -46,11 +45,10 @@ import numpy as np
 import scipy
 
 from fgnav import __version__
-from fgnav.jsonio import jsonable
+from fgnav.jsonio import write_json
 from fgnav.metrics import position_metrics
 from fgnav.nlos import improved_rwgh, rwgh
 from fgnav.pipelines import RunContext, catalogue, get
-from fgnav.report import write_atomic
 from fgnav.scenario import load_scenario, scenario_to_dict
 from fgnav.sim import simulate
 
@@ -352,7 +350,7 @@ def bench_to_file(scenario, out: Path, *, pipelines: list[str] | None = None,
     out = Path(out)
 
     def write(doc: dict) -> None:
-        write_atomic(out, json.dumps(jsonable(doc), indent=1, allow_nan=False) + "\n")
+        write_json(out, doc)
 
     doc = run_bench(scenario, pipelines=pipelines, rwgh_epochs=rwgh_epochs, progress=progress,
                     checkpoint=write)

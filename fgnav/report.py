@@ -3,21 +3,16 @@ thesis-style tables printed by ``fgnav run``. Files are written atomically."""
 
 from __future__ import annotations
 
-import json
 import math
 import tomllib
 from importlib import resources
 from pathlib import Path
 
-from fgnav.atomic import atomic_write
+from fgnav.atomic import write_text
+from fgnav.jsonio import write_json
 
-__all__ = ["write_atomic", "thesis_tables", "format_pipeline_table", "format_thesis_table",
+__all__ = ["thesis_tables", "format_pipeline_table", "format_thesis_table",
            "format_uav_table", "write_report", "render_markdown", "thesis_style_tables"]
-
-
-def write_atomic(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (:func:`fgnav.atomic.atomic_write`)."""
-    return atomic_write(path, lambda fh: fh.write(text))
 
 
 def thesis_tables() -> dict:
@@ -126,37 +121,12 @@ def format_uav_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, tuple):
-        return list(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _clean(o):
-    """Replace non-finite floats by None (JSON has no NaN)."""
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    return o
-
-
 def write_report(out_dir: Path, report: dict, markdown: str) -> tuple[Path, Path]:
     """Write ``report.json`` and ``report.md`` into ``out_dir`` (atomically each)."""
     out_dir = Path(out_dir)
-    text = json.dumps(_clean(json.loads(json.dumps(report, default=_json_default))), indent=2,
-                      allow_nan=False)
     pj, pm = out_dir / "report.json", out_dir / "report.md"
-    write_atomic(pj, text + "\n")
-    write_atomic(pm, markdown)
+    write_json(pj, report, indent=2)
+    write_text(pm, markdown)
     return pj, pm
 
 

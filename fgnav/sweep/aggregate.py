@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fgnav.atomic import atomic_write
+from fgnav.atomic import write_text
 from fgnav.sweep.grid import SweepSpec, Task
 from fgnav.sweep.tasks import is_ok, record_problem
 
@@ -219,7 +219,7 @@ def _pm(mean, std, nd: int) -> str:
 
 
 def _write_text(path: Path, text: str) -> Path:
-    return atomic_write(path, lambda fh: fh.write(text))
+    return write_text(path, text)
 
 
 def _csv_columns(spec: SweepSpec) -> list[str]:
