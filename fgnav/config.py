@@ -239,6 +239,31 @@ class GraphSection:
     def __post_init__(self):
         _check_instance(self, "graph.")
 
+    def check_rates(self, imu_rate_hz: float, gnss_rate_hz: float,
+                    uwb_rate_hz: float | None) -> None:
+        """Refuse a keyframe rate the sensors' rates cannot carry (:class:`ScenarioError`).
+
+        The keyframe rate must divide the IMU rate, be a multiple of the GNSS rate (every GNSS
+        epoch on a keyframe) and, when ranges are used (``uwb_rate_hz`` not None), divide the
+        UWB rate (every keyframe has a UWB epoch).
+        """
+        kf = self.keyframe_hz
+
+        def integer(x: float) -> bool:
+            return x >= 1.0 - 1e-9 and abs(x - round(x)) <= 1e-9
+
+        if not integer(imu_rate_hz / kf):
+            raise ScenarioError("graph.keyframe_hz", f"{kf:g} Hz must divide the IMU rate"
+                                f" ({imu_rate_hz:g} Hz, imu.rate_hz)")
+        if not integer(kf / gnss_rate_hz):
+            raise ScenarioError("graph.keyframe_hz", f"{kf:g} Hz must be a multiple of the GNSS"
+                                f" rate ({gnss_rate_hz:g} Hz, gnss.rate_hz): set"
+                                f" graph.keyframe_hz to {gnss_rate_hz:g} or a multiple")
+        if uwb_rate_hz is not None and not integer(uwb_rate_hz / kf):
+            raise ScenarioError("graph.keyframe_hz", f"{kf:g} Hz must divide the UWB rate"
+                                f" ({uwb_rate_hz:g} Hz, uwb.rate_hz): every keyframe needs a"
+                                " UWB epoch")
+
 
 def _check_instance(section, prefix: str) -> None:
     """Validate a section built directly in Python (not through :func:`build_section`)."""

@@ -1,0 +1,65 @@
+"""Checks that a set of pipelines can run on a dataset's shape, before any work.
+
+:func:`check_fit` refuses, with a :class:`~fgnav.errors.ConfigError` naming the keys:
+
+* graph pipelines whose keyframe rate the sensor rates cannot carry
+  (:meth:`fgnav.config.GraphSection.check_rates`);
+* RWGH pipelines whose smallest subset (``nlos.rwgh_min_subset``) exceeds the number of
+  wingmen, or whose subset enumeration per epoch exceeds :data:`MAX_RWGH_SOLVES` (classic RWGH
+  is exponential in the number of wingmen: 30 wingmen need ~1e9 solves per epoch);
+* every pipeline when the swarm has no wingman to range to (except ``tc:none``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fgnav.config import EstimatorConfig
+from fgnav.errors import ConfigError
+from fgnav.nlos.trilateration import classic_solve_count, improved_solve_count
+from fgnav.pipelines import catalogue
+from fgnav.pipelines.graph import GRAPH_ESTIMATORS
+
+__all__ = ["RunShape", "check_fit", "MAX_RWGH_SOLVES"]
+
+MAX_RWGH_SOLVES = 100_000
+"""Largest number of RWGH subset solves per UWB epoch a run may ask for."""
+
+
+@dataclass(frozen=True)
+class RunShape:
+    """What the checks need to know of a dataset (or of the scenario that will make one)."""
+
+    n_wingmen: int
+    imu_rate_hz: float
+    gnss_rate_hz: float
+    uwb_rate_hz: float
+
+
+def check_fit(names: list[str], config: EstimatorConfig, shape: RunShape) -> None:
+    """Refuse pipelines ``names`` that cannot run on ``shape`` with ``config`` (rules above)."""
+    cat = catalogue()
+    specs = [cat[n] for n in names]
+    graphs = [s for s in specs if s.estimator in GRAPH_ESTIMATORS]
+    if graphs:
+        config.graph.check_rates(shape.imu_rate_hz, shape.gnss_rate_hz, shape.uwb_rate_hz)
+    m = config.nlos.rwgh_min_subset
+    for s in specs:
+        if s.nlos not in ("rwgh", "irwgh"):
+            continue
+        if m > shape.n_wingmen:
+            raise ConfigError("nlos.rwgh_min_subset", f"{m} is more than the {shape.n_wingmen}"
+                              f" wingmen: '{s.name}' could never form a subset (set it to at"
+                              f" most {shape.n_wingmen}, or drop the RWGH pipelines)")
+        count = (classic_solve_count if s.nlos == "rwgh" else improved_solve_count)(
+            shape.n_wingmen, max(m, 4))
+        if count > MAX_RWGH_SOLVES:
+            raise ConfigError("pipelines", f"'{s.name}' would solve {count:.3g} subsets per UWB"
+                              f" epoch with {shape.n_wingmen} wingmen (at most"
+                              f" {MAX_RWGH_SOLVES:.0e}); classic RWGH grows as 2^n: use"
+                              " 'irwgh' or fewer wingmen")
+    if shape.n_wingmen < 1:
+        coop = [s.name for s in specs if s.name != "tc:none"]
+        if coop:
+            raise ConfigError("pipelines", f"{coop[0]} needs wingmen to range to; the swarm has"
+                              " none")
