@@ -1,0 +1,237 @@
+"""Single point positioning: per-epoch weighted least squares with one receiver clock per
+system and residual-based fault detection and exclusion, and the corrected measurements that
+the factor graphs reuse.
+
+Measurement model of a pseudorange P of satellite s from a receiver at r (ECEF, m) with the
+clock offset c dt_sys [m] of its system:
+
+    P + c dt_s - T(el) - I(el, az) = |r_s - r| + c dt_sys + noise,
+
+with r_s the satellite at transmit time rotated into the ECEF frame at reception
+(:mod:`.ephemeris`), dt_s its clock with relativistic term and group delay, T and I the
+troposphere and ionosphere (:mod:`.corrections`). The left side is the *corrected
+pseudorange* ``pc_m``.
+
+Fault detection: after convergence the weighted residual sum of squares is tested against the
+chi-square quantile (1 - alpha, n - m degrees of freedom); on failure and with n - m >= 2 the
+observation of the largest standardised residual w_i / sqrt(sigma_i^2 - (H P H^T)_ii) is
+excluded and the epoch solved again (RAIM-FDE, Kaplan & Hegarty 2017 sec. 7.5), until the
+test passes or the redundancy is 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+from fgnav import geodesy
+from fgnav.constants import C_M_PER_S, DEG
+from fgnav.gnss import corrections as corr
+from fgnav.gnss import ephemeris as ephm
+from fgnav.gnss.config import GnssConfig
+from fgnav.gnss.rinex import Ephemerides, Observations, gps_week_tow
+
+__all__ = ["EpochMeasurements", "SppEpoch", "prepare_epoch", "model_epoch", "solve_epoch",
+           "run_spp", "WAVELENGTH_L1_M"]
+
+WAVELENGTH_L1_M = C_M_PER_S / 1575.42e6
+"""GPS L1 / Galileo E1 carrier wavelength [m]."""
+
+
+@dataclass
+class EpochMeasurements:
+    """Observations of one epoch with satellite states at transmit time (un-rotated).
+
+    ``sats`` (K,), ``sys`` (K,) system letters, ``pr_m`` (K,), ``doppler_hz`` (K,) (NaN when not
+    observed), ``states`` :class:`fgnav.gnss.ephemeris.SatStates`.
+    """
+
+    t_rx_s: float
+    sats: np.ndarray
+    sys: np.ndarray
+    pr_m: np.ndarray
+    doppler_hz: np.ndarray
+    states: ephm.SatStates
+    no_ephemeris: list = field(default_factory=list)
+
+
+@dataclass
+class Model:
+    """Per-observation model terms at a receiver position (all (K,))."""
+
+    r_sat: np.ndarray
+    v_sat: np.ndarray
+    pc_m: np.ndarray
+    el: np.ndarray
+    az: np.ndarray
+    sigma_m: np.ndarray
+    tropo_m: np.ndarray
+    iono_m: np.ndarray
+
+
+@dataclass
+class SppEpoch:
+    """One epoch's SPP result; ``ok`` False when too few satellites (``reason`` says why)."""
+
+    t_rx_s: float
+    ok: bool
+    reason: str = ""
+    r_e_m: np.ndarray | None = None
+    clock_m: dict = field(default_factory=dict)
+    used: np.ndarray | None = None          # (K,) bool, after mask and FDE
+    excluded: list = field(default_factory=list)
+    residual_m: np.ndarray | None = None    # (K,), NaN for unused
+    model: Model | None = None
+    meas: EpochMeasurements | None = None
+
+
+def prepare_epoch(obs: Observations, nav: Ephemerides, k: int) -> EpochMeasurements:
+    """Select ephemerides and compute satellite states at transmit time for epoch ``k``."""
+    t = float(obs.t_gps_s[k])
+    pr = obs.pr_m[k]
+    ok = np.isfinite(pr)
+    sats, idx, missing = [], [], []
+    for j in np.flatnonzero(ok):
+        i = ephm.select(nav, obs.sats[j], t)
+        if i is None:
+            missing.append(obs.sats[j])
+            continue
+        sats.append(j)
+        idx.append(i)
+    j = np.asarray(sats, dtype=int)
+    st = ephm.sat_states(nav, np.asarray(idx, dtype=int), np.full(j.size, t), pr[j])
+    names = np.asarray(obs.sats, dtype=object)[j].astype(str) if j.size else np.empty(0, str)
+    return EpochMeasurements(t, names, np.array([s[0] for s in names], dtype=str), pr[j],
+                             obs.doppler_hz[k][j], st, missing)
+
+
+def model_epoch(m: EpochMeasurements, r_rx, nav: Ephemerides, cfg: GnssConfig) -> Model:
+    """Rotated satellite states, corrected pseudoranges, elevations and sigmas at ``r_rx``.
+
+    Atmospheric corrections and elevations need a position near the earth: for |r_rx| < 6000
+    km (the start of an iteration from the earth's centre) they are 0 and 90 deg.
+    """
+    r_rx = np.asarray(r_rx, float)
+    r_sat, v_sat = ephm.rotate_to_receive_frame(m.states.r_e_m, m.states.v_e_mps, r_rx)
+    K = m.pr_m.size
+    if np.linalg.norm(r_rx) > 6.0e6:
+        lla = geodesy.ecef_to_lla(r_rx)
+        az, el = corr.az_el(r_sat, r_rx)
+        tropo = corr.troposphere_m(lla, el) if cfg.troposphere else np.zeros(K)
+        if cfg.ionosphere and nav.klobuchar_alpha is not None:
+            _, tow = gps_week_tow(m.t_rx_s)
+            iono = C_M_PER_S * corr.klobuchar_s(nav.klobuchar_alpha, nav.klobuchar_beta, lla,
+                                                az, el, tow)
+        else:
+            iono = np.zeros(K)
+    else:
+        az, el = np.zeros(K), np.full(K, np.pi / 2)
+        tropo = iono = np.zeros(K)
+    pc = m.pr_m + C_M_PER_S * m.states.clock_s - tropo - iono
+    return Model(r_sat, v_sat, pc, el, az, corr.pseudorange_sigma_m(cfg.sigma_m, el), tropo,
+                 iono)
+
+
+def _wls(r0, clocks0, md: Model, use, sys_cols, n_iter=10):
+    """Gauss-Newton on (r, clocks) for the observations ``use``; returns r, clocks, H, W, v."""
+    r = r0.copy()
+    clk = clocks0.copy()
+    for _ in range(n_iter):
+        d = md.r_sat[use] - r
+        rho = np.linalg.norm(d, axis=1)
+        e = d / rho[:, None]
+        H = np.zeros((use.sum(), 3 + clk.size))
+        H[:, :3] = -e
+        H[np.arange(use.sum()), 3 + sys_cols[use]] = 1.0
+        v = md.pc_m[use] - (rho + clk[sys_cols[use]])
+        w = 1.0 / md.sigma_m[use]
+        dx = np.linalg.lstsq(H * w[:, None], v * w, rcond=None)[0]
+        r += dx[:3]
+        clk += dx[3:]
+        if np.linalg.norm(dx) < 1e-4:
+            break
+    d = md.r_sat[use] - r
+    rho = np.linalg.norm(d, axis=1)
+    e = d / rho[:, None]
+    H[:, :3] = -e
+    v = md.pc_m[use] - (rho + clk[sys_cols[use]])
+    return r, clk, H, w, v
+
+
+def solve_epoch(m: EpochMeasurements, nav: Ephemerides, cfg: GnssConfig, r_init=None,
+                systems: str = "GE") -> SppEpoch:
+    """Weighted least squares position and per-system clocks of one epoch, with FDE."""
+    r = np.zeros(3) if r_init is None else np.asarray(r_init, float).copy()
+    K = m.pr_m.size
+    present = [s for s in systems if np.any(m.sys == s)]
+    res = SppEpoch(m.t_rx_s, False, meas=m)
+    if K < 3 + max(len(present), 1):
+        res.reason = f"{K} satellites with ephemeris (need {3 + max(len(present), 1)})"
+        return res
+    mask = cfg.elevation_mask_deg * DEG
+    excluded = np.zeros(K, bool)
+    for _outer in range(3):  # position from the centre, then mask/corrections at the estimate
+        md = model_epoch(m, r, nav, cfg)
+        use = (md.el >= mask) & ~excluded
+        present = [s for s in systems if np.any(m.sys[use] == s)]
+        cols = np.array([present.index(s) if s in present else 0 for s in m.sys])
+        n_unk = 3 + len(present)
+        if use.sum() < n_unk:
+            res.reason = f"{use.sum()} satellites above the mask (need {n_unk})"
+            return res
+        r_new, clk, H, w, v = _wls(r, np.zeros(len(present)), md, use, cols)
+        if np.linalg.norm(r_new - r) < 1e-3:
+            r = r_new
+            break
+        r = r_new
+    md = model_epoch(m, r, nav, cfg)
+    use = (md.el >= mask) & ~excluded
+    r, clk, H, w, v = _wls(r, clk, md, use, cols)
+    while cfg.fde:
+        n, p = use.sum(), H.shape[1]
+        if n - p < 1:
+            break
+        t_stat = float(np.sum((v * w) ** 2))
+        if t_stat <= chi2.ppf(1.0 - cfg.fde_alpha, n - p) or n - p < 2:
+            break
+        Hw = H * w[:, None]
+        P = np.linalg.inv(Hw.T @ Hw)
+        q = 1.0 / w**2 - np.einsum("ij,jk,ik->i", H, P, H)
+        std = np.abs(v) / np.sqrt(np.maximum(q, 1e-12))
+        bad = np.flatnonzero(use)[int(np.argmax(std))]
+        excluded[bad] = True
+        use = (md.el >= mask) & ~excluded
+        present_now = [s for s in present if np.any(m.sys[use] == s)]
+        if present_now != present:
+            present = present_now
+            cols = np.array([present.index(s) if s in present else 0 for s in m.sys])
+            clk = np.zeros(len(present))
+        if use.sum() < 3 + len(present):
+            break
+        r, clk, H, w, v = _wls(r, clk, md, use, cols)
+    resid = np.full(K, np.nan)
+    resid[use] = v
+    res.ok = True
+    res.r_e_m = r
+    res.clock_m = {s: float(clk[i]) for i, s in enumerate(present)}
+    res.used = use
+    res.excluded = [str(s) for s in m.sats[excluded]]
+    res.residual_m = resid
+    res.model = md
+    return res
+
+
+def run_spp(obs: Observations, nav: Ephemerides, cfg: GnssConfig, systems: str = "GE"):
+    """SPP at every epoch (each epoch from the previous solution, the first from the earth's
+    centre). Returns the list of :class:`SppEpoch` (``ok`` False where unsolvable)."""
+    out = []
+    r_prev = None
+    for k in range(obs.t_gps_s.size):
+        m = prepare_epoch(obs, nav, k)
+        e = solve_epoch(m, nav, cfg, r_prev, systems)
+        if e.ok:
+            r_prev = e.r_e_m
+        out.append(e)
+    return out
