@@ -111,6 +111,23 @@ def cmd_bench(args) -> int:
     return main_bench(args)
 
 
+def cmd_gnss(args) -> int:
+    from fgnav.apps.gnss import GNSS_ERRORS, run_gnss
+
+    try:
+        report = run_gnss(args.obs, args.nav, marker=args.marker, systems=args.systems,
+                          overrides=args.overrides, out_dir=args.out, figures=args.figures)
+    except GNSS_ERRORS as exc:
+        print(f"fgnav: error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    for r in report["solutions"]:
+        h, v = r["rmse_h_m"], r["rmse_v_m"]
+        err = "" if h is None else f"  RMS h {h:.2f} m, v {v:.2f} m"
+        print(f"{r['name']:16s} {r['mode']:8s} {r['n_epochs']:5d} epochs{err}")
+    print(f"wrote {args.out}/report.json")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     try:
         n = int(text)
@@ -198,6 +215,27 @@ def build_parser() -> argparse.ArgumentParser:
                     help="UWB epochs timed for classic vs improved RWGH (default 200)")
     pb.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     pb.set_defaults(func=cmd_bench)
+
+    pg = sub.add_parser(
+        "gnss",
+        help="SPP and GNSS factor graphs on a RINEX 3 observation + navigation pair",
+        description="Per-epoch SPP and the static/kinematic GNSS factor graphs (iSAM2 causal,"
+        " batch smoothed) on real RINEX 3 data, scored against --marker. Writes report.json,"
+        " report.md, positions_*.csv, satellites.csv and figures into --out (docs/gnss.md).",
+    )
+    pg.add_argument("obs", type=Path, help="RINEX 3 observation file")
+    pg.add_argument("nav", type=Path, help="RINEX 3 broadcast navigation file")
+    pg.add_argument("--marker", default=None, metavar="X,Y,Z",
+                    help="surveyed ECEF position [m] to score against")
+    pg.add_argument("--systems", default="GE", choices=("G", "E", "GE"),
+                    help="constellations (default GE)")
+    pg.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="KEY=VALUE", help="gnss.* option, e.g. gnss.troposphere=false;"
+                    " repeatable")
+    pg.add_argument("--out", type=Path, default=Path("results/gnss"),
+                    help="output folder (default results/gnss)")
+    pg.add_argument("--no-figures", dest="figures", action="store_false", help="skip the PNGs")
+    pg.set_defaults(func=cmd_gnss)
     return p
 
 

@@ -235,3 +235,59 @@ def run_spp(obs: Observations, nav: Ephemerides, cfg: GnssConfig, systems: str =
             r_prev = e.r_e_m
         out.append(e)
     return out
+
+
+@dataclass
+class GraphEpoch:
+    """The used observations of one epoch, corrected at the SPP position, for the graphs.
+
+    ``t_rx_s``; ``sats``/``sys`` (K,); ``r_sat_e_m``/``v_sat_e_mps`` (K, 3) satellite states at
+    transmit time in the ECEF frame at reception; ``pc_m`` (K,) corrected pseudoranges (module
+    doc: range + receiver clock of the system); ``sigma_m`` (K,); ``doppler_hz`` (K,) (NaN when
+    not observed); ``sat_clock_drift`` (K,) [s/s]; ``r_lin_e_m`` (3,) the position the
+    corrections were evaluated at (SPP, or the last SPP solution when this epoch had none);
+    ``spp`` the epoch's SPP result.
+    """
+
+    t_rx_s: float
+    sats: np.ndarray
+    sys: np.ndarray
+    r_sat_e_m: np.ndarray
+    v_sat_e_mps: np.ndarray
+    pc_m: np.ndarray
+    sigma_m: np.ndarray
+    doppler_hz: np.ndarray
+    sat_clock_drift: np.ndarray
+    r_lin_e_m: np.ndarray
+    spp: SppEpoch
+
+
+def graph_epochs(spp: list, nav: Ephemerides, cfg: GnssConfig) -> list:
+    """Per-epoch graph inputs from the SPP results: the observations SPP used (above the mask,
+    not excluded by FDE), corrected at the SPP position. The corrections' sensitivity to the
+    position is small (troposphere and ionosphere change by mm per metre); an epoch without
+    SPP solution is corrected at the last solution before it (or the first after it) and keeps
+    its observations above the mask."""
+    good = [i for i, e in enumerate(spp) if e.ok]
+    if not good:
+        return []
+    out = []
+    mask = cfg.elevation_mask_deg * DEG
+    for i, e in enumerate(spp):
+        m = e.meas
+        if e.ok:
+            r_lin, md, use = e.r_e_m, e.model, e.used
+        else:
+            prev = [j for j in good if j < i]
+            r_lin = spp[prev[-1] if prev else good[0]].r_e_m
+            md = model_epoch(m, r_lin, nav, cfg) if m.pr_m.size else None
+            use = md.el >= mask if md is not None else np.zeros(0, bool)
+        if md is None:
+            z = np.zeros((0, 3))
+            out.append(GraphEpoch(e.t_rx_s, np.empty(0, str), np.empty(0, str), z, z,
+                                  np.empty(0), np.empty(0), np.empty(0), np.empty(0), r_lin, e))
+            continue
+        out.append(GraphEpoch(e.t_rx_s, m.sats[use], m.sys[use], md.r_sat[use], md.v_sat[use],
+                              md.pc_m[use], md.sigma_m[use], m.doppler_hz[use],
+                              m.states.clock_drift[use], r_lin, e))
+    return out
