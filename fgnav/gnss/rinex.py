@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -213,8 +214,16 @@ def _load(path: Path, **kw):
                          ) from None
 
 
+def _file_key(path: Path):
+    st = path.stat()
+    return (str(path.resolve()), st.st_mtime_ns, st.st_size)
+
+
 def read_obs(path, systems: str = "GE") -> Observations:
     """Read a RINEX 3 observation file, keeping the code observations of ``systems``.
+
+    Results are cached per (file, modification time, size, systems) for the process: the
+    returned arrays are shared and must not be modified.
 
     Parameters
     ----------
@@ -230,6 +239,11 @@ def read_obs(path, systems: str = "GE") -> Observations:
     path = Path(path)
     if not path.is_file():
         raise RinexError(f"{path}: no such file")
+    return _read_obs(path, systems, _file_key(path))
+
+
+@lru_cache(maxsize=8)
+def _read_obs(path: Path, systems: str, _key) -> Observations:
     _header_check(path, "O")
     _check_obs_complete(path)
     ds = _load(path, use=set(systems))
@@ -283,6 +297,9 @@ def read_nav(path) -> Ephemerides:
     """Read a RINEX 3 navigation file: GPS and Galileo Keplerian records and the GPS Klobuchar
     coefficients.
 
+    Results are cached per (file, modification time, size) for the process: the returned
+    arrays are shared and must not be modified.
+
     Raises
     ------
     RinexError
@@ -291,6 +308,11 @@ def read_nav(path) -> Ephemerides:
     path = Path(path)
     if not path.is_file():
         raise RinexError(f"{path}: no such file")
+    return _read_nav(path, _file_key(path))
+
+
+@lru_cache(maxsize=8)
+def _read_nav(path: Path, _key) -> Ephemerides:
     _header_check(path, "N")
     _check_nav_complete(path)
     ds = _load(path, use={"G", "E"})
