@@ -40,7 +40,9 @@ class GnssConfig:
     kernel_width : float
         Kernel width in sigmas (0: the kernel's default).
     factorization : str
-        ``QR`` or ``CHOLESKY`` for iSAM2 and the batch solver (QR: clocks in seconds).
+        ``CHOLESKY`` (default) or ``QR`` for iSAM2 and the batch solver. The clocks are in
+        seconds (Jacobian c); both give the same positions to < 1 nm on the test file
+        (``docs/gnss.md``), Cholesky in half the time.
     clock_bias_rw_m_per_rt_s : float
         Random-walk 1-sigma of the receiver clock bias beyond its drift [m/sqrt(s)] (1.0).
     clock_drift_rw_mps_per_rt_s : float
@@ -62,7 +64,7 @@ class GnssConfig:
     fde_alpha: float = 1e-3
     kernel: str = "none"
     kernel_width: float = 0.0
-    factorization: str = "QR"
+    factorization: str = "CHOLESKY"
     clock_bias_rw_m_per_rt_s: float = 1.0
     clock_drift_rw_mps_per_rt_s: float = 0.1
     accel_sd_mps2: float = 1.0

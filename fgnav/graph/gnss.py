@@ -49,7 +49,9 @@ _CLOCK0_SD = (1e-3, 1e-6)  # prior on [b_0 s, d_0 s/s] around SPP: 300 km, 300 m
 class GraphSolution:
     """Positions (N, 3) ECEF [m] per epoch, causal (iSAM2) and smoothed (batch); post-fit
     residuals [m] per epoch (list of (K,) arrays) of each; the Galileo inter-system bias [m]
-    (smoothed, NaN without Galileo); runtimes [s]."""
+    (smoothed, NaN without Galileo); smoothed receiver clock bias c b_k [m] and drift c d_k
+    [m/s] (N,); smoothed velocity (N, 3) ECEF [m/s] (kinematic; zeros for static); runtimes
+    [s]."""
 
     kind: str
     r_causal_e_m: np.ndarray
@@ -58,6 +60,8 @@ class GraphSolution:
     resid_smoothed_m: list
     isb_m: float
     clock_smoothed_m: np.ndarray
+    clock_drift_smoothed_mps: np.ndarray
+    v_smoothed_e_mps: np.ndarray
     runtime_causal_s: float
     runtime_smoothed_s: float
 
@@ -199,7 +203,7 @@ def _build(epochs: list, kind: str, cfg: GnssConfig, frame: model.TangentFrame):
                     float(e.sat_clock_drift[i]),
                     gtsam.noiseModel.Isotropic.Sigma(1, cfg.doppler_sigma_mps)))
         steps.append((g, v))
-    return steps, (X, V, C, D, ISB), use_isb
+    return steps, (X, V, C, D, ISB), use_isb, T
 
 
 def _residual(e: GraphEpoch, k: int, est, keys, use_isb, frame):
@@ -226,7 +230,7 @@ def solve_graph(epochs: list[GraphEpoch], kind: str, cfg: GnssConfig) -> GraphSo
         raise ValueError(f"graph kind {kind!r}")
     first = next(e for e in epochs if e.spp.ok)
     frame = model.TangentFrame(geodesy.ecef_to_lla(first.spp.r_e_m))
-    steps, keys, use_isb = _build(epochs, kind, cfg, frame)
+    steps, keys, use_isb, T = _build(epochs, kind, cfg, frame)
     X = keys[0]
     # causal: iSAM2, one update per epoch
     t0 = time.perf_counter()
@@ -261,7 +265,11 @@ def solve_graph(epochs: list[GraphEpoch], kind: str, cfg: GnssConfig) -> GraphSo
                          for k in range(len(epochs))])
     t_smooth = time.perf_counter() - t0
     resid_s = [_residual(e, k, est, keys, use_isb, frame) for k, e in enumerate(epochs)]
-    clock = np.array([C_M_PER_S * est.atDouble(keys[2](k)) for k in range(len(epochs))])
+    n = len(epochs)
+    clock = np.array([C_M_PER_S * est.atDouble(keys[2](k)) for k in range(n)])
+    back = np.array([C_M_PER_S * est.atDouble(keys[3](k)) for k in range(n)])
+    vel = (np.array([frame.R_et @ est.atVector(keys[1](k)) for k in range(n)])
+           if kind == "kinematic" else np.zeros((n, 3)))
     return GraphSolution(kind, np.array(causal), smoothed, resid_c, resid_s,
                          -est.atDouble(keys[4]) if use_isb else float("nan"), clock,
-                         t_causal, t_smooth)
+                         (clock - back) / T, vel, t_causal, t_smooth)
