@@ -123,6 +123,7 @@ def run_gnss(obs_path, nav_path, *, marker: str | None = None, systems: str = "G
     report : dict
         ``{"fgnav_version", "obs_file", "nav_file", "marker_ecef_m" | None, "systems",
         "config", "n_epochs", "epochs_without_solution": [{"tow", "reason"}],
+        "satellites_without_ephemeris", "failures": [{"name", "message"}],
         "galileo_isb_m", "solutions": [{"name", "mode", "n_epochs", "rmse_enu_m",
         "mean_enu_m", "rmse_h_m", "rmse_v_m", "p95_h_m", "residual_rms_m",
         "excluded_observations", "runtime_s"}]}``.
@@ -161,12 +162,16 @@ def run_gnss(obs_path, nav_path, *, marker: str | None = None, systems: str = "G
     rows = [{"name": "spp", "mode": "causal", "n_epochs": len(ok), **score(r_spp, r_marker),
              "residual_rms_m": _rms([e.residual_m for e in ok]),
              "excluded_observations": n_excl, "runtime_s": t_spp}]
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _positions_csv(out_dir / "positions_spp.csv", t_ok, r_spp)
+    positions = {"positions_spp.csv": (t_ok, r_spp)}
     gep = graph_epochs(spp, nav, cfg)
-    graphs = {}
+    graphs, failures = {}, []
     for kind in ("static", "kinematic"):
-        sol = solve_graph(gep, kind, cfg)
+        try:
+            sol = solve_graph(gep, kind, cfg)
+        except RuntimeError as exc:  # gtsam's (e.g. an indeterminant system): reported
+            failures.append({"name": f"graph-{kind}", "message": str(exc).splitlines()[0]
+                             if str(exc) else type(exc).__name__})
+            continue
         graphs[kind] = sol
         name = f"graph-{kind}"
         for mode, r, res, rt in (("causal", sol.r_causal_e_m, sol.resid_causal_m,
@@ -177,7 +182,7 @@ def run_gnss(obs_path, nav_path, *, marker: str | None = None, systems: str = "G
                          "residual_rms_m": _rms(res), "excluded_observations": n_excl,
                          "runtime_s": rt})
             suffix = "" if mode == "smoothed" else "_causal"
-            _positions_csv(out_dir / f"positions_{name}{suffix}.csv", t_all, r)
+            positions[f"positions_{name}{suffix}.csv"] = (t_all, r)
     sat_rows = []
     for e in ok:
         _, tow = gps_week_tow(e.t_rx_s)
@@ -185,9 +190,7 @@ def run_gnss(obs_path, nav_path, *, marker: str | None = None, systems: str = "G
         for i in np.flatnonzero(e.used):
             sat_rows.append([f"{tow:.3f}", m.sats[i], *(f"{x:.4f}" for x in md.r_sat[i]),
                              *(f"{x:.6f}" for x in md.v_sat[i]), f"{m.states.clock_s[i]:.12e}"])
-    _csv(out_dir / "satellites.csv", ["tow", "sat", "x", "y", "z", "vx", "vy", "vz", "clock_s"],
-         sat_rows)
-    isb = graphs["static"].isb_m
+    isb = graphs["static"].isb_m if "static" in graphs else float("nan")
     report = {
         "fgnav_version": fgnav.__version__,
         "obs_file": str(obs_path), "nav_file": str(nav_path),
@@ -196,9 +199,17 @@ def run_gnss(obs_path, nav_path, *, marker: str | None = None, systems: str = "G
         "n_epochs": int(t_all.size),
         "epochs_without_solution": [{"tow": float(tow_all[i]), "reason": e.reason}
                                     for i, e in enumerate(spp) if not e.ok],
+        "satellites_without_ephemeris": sorted({s for e in spp for s in e.meas.no_ephemeris}),
         "galileo_isb_m": None if not np.isfinite(isb) else float(isb),
         "solutions": rows,
+        "failures": failures,
     }
+    # every result computed: write (each file atomically)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for fname, (t, r) in positions.items():
+        _positions_csv(out_dir / fname, t, r)
+    _csv(out_dir / "satellites.csv", ["tow", "sat", "x", "y", "z", "vx", "vy", "vz", "clock_s"],
+         sat_rows)
     atomic_write(out_dir / "report.json", lambda fh: json.dump(report, fh, indent=2))
     atomic_write(out_dir / "report.md", lambda fh: fh.write(_markdown(report)))
     if figures:
@@ -231,6 +242,11 @@ def _markdown(rep: dict) -> str:
                   f" {r['runtime_s']:.2f} |\n")
     if rep["galileo_isb_m"] is not None:
         buf.write(f"\nGalileo inter-system bias (static graph): {rep['galileo_isb_m']:.3f} m\n")
+    if rep["satellites_without_ephemeris"]:
+        buf.write("\nObserved without a usable ephemeris (not used): "
+                  f"{', '.join(rep['satellites_without_ephemeris'])}\n")
+    for f in rep["failures"]:
+        buf.write(f"\n{f['name']} failed: {f['message']}\n")
     for e in rep["epochs_without_solution"]:
         buf.write(f"\n- tow {e['tow']:.1f}: {e['reason']}")
     buf.write("\n")

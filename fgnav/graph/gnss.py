@@ -125,6 +125,22 @@ def _clock_transition(keys, T, cfg: GnssConfig, at):
     return model.clock_gaussian_factor(keys, blocks, np.zeros(2), Q, at=at)
 
 
+_CLOCK_STEP_M = 1000.0
+
+
+def _clock_breaks(t, b_s) -> np.ndarray:
+    """Epochs (N,) bool where the receiver clock steps (a receiver's millisecond jump): the SPP
+    clock change departs from the median drift by more than 1 km. The clock chain restarts
+    there from a prior instead of the transition."""
+    out = np.zeros(t.size, bool)
+    if t.size < 3:
+        return out
+    rate = np.diff(b_s) / np.diff(t)
+    step = np.abs(rate - np.median(rate)) * np.diff(t) * C_M_PER_S > _CLOCK_STEP_M
+    out[1:] = step
+    return out
+
+
 def _build(epochs: list, kind: str, cfg: GnssConfig, frame: model.TangentFrame):
     """Per-epoch lists of (new factors, new values) and the dt used (median epoch interval)."""
     X, V, C, D, ISB = _keys(kind)
@@ -141,7 +157,10 @@ def _build(epochs: list, kind: str, cfg: GnssConfig, frame: model.TangentFrame):
         b0 = np.array([e.spp.clock_m.get("E", np.nan) if e.spp.ok else np.nan for e in epochs])
         good = np.isfinite(b0)
     b0 = np.interp(t, t[good], b0[good]) / C_M_PER_S
+    breaks = _clock_breaks(t, b0)
     d0 = np.gradient(b0, t) if t.size > 1 else np.zeros(1)
+    for k in np.flatnonzero(breaks):  # no drift estimate across a clock step
+        d0[k] = d0[k + 1] if k + 1 < t.size and not breaks[k + 1] else d0[k - 1]
     has_gps = any(np.any(e.sys == "G") for e in epochs)
     has_gal = any(np.any(e.sys == "E") for e in epochs)
     use_isb = has_gps and has_gal
@@ -168,13 +187,13 @@ def _build(epochs: list, kind: str, cfg: GnssConfig, frame: model.TangentFrame):
         v.insert(C(k), float(b0[k]))
         v.insert(D(k), float(b0[k] - T * d0[k]))
         lin = gtsam.Values()
-        if k == 0:
+        if k == 0 or breaks[k]:
             M = model.clock_state_matrix(T)
-            g.add(model.clock_gaussian_factor([C(0), D(0)], [M[:, 0], M[:, 1]],
-                                              np.array([b0[0], d0[0]]),
+            g.add(model.clock_gaussian_factor([C(k), D(k)], [M[:, 0], M[:, 1]],
+                                              np.array([b0[k], d0[k]]),
                                               np.diag(np.square(_CLOCK0_SD)),
-                                              at=np.array([b0[0], b0[0] - T * d0[0]])))
-            if use_isb:
+                                              at=np.array([b0[k], b0[k] - T * d0[k]])))
+            if use_isb and k == 0:
                 v.insert(ISB, -float(np.median(isb0)) if isb0 else 0.0)
         else:
             for key, val in ((C(k - 1), b0[k - 1]), (D(k - 1), b0[k - 1] - T * d0[k - 1]),

@@ -63,3 +63,21 @@ def test_qr_and_cholesky_agree_with_clocks_in_seconds(epochs):
         # equilibration, and Cholesky's accuracy depends on the latter (van der Sluis)
         np.testing.assert_allclose(ch.r_smoothed_e_m, qr.r_smoothed_e_m, rtol=0, atol=1e-6)
         np.testing.assert_allclose(ch.r_causal_e_m, qr.r_causal_e_m, rtol=0, atol=1e-6)
+
+
+def test_a_millisecond_clock_step_restarts_the_clock_chain(epochs):
+    """Receivers steer their clock by 1 ms steps: every pseudorange jumps by c 1e-3 s (300 km),
+    which no clock process noise covers. The graphs restart the clock there."""
+    ge, cfg = epochs
+    step = C * 1e-3
+    jumped = [replace(e, pc_m=e.pc_m + (step if k >= 30 else 0.0),
+                      spp=replace(e.spp, clock_m={s: c + (step if k >= 30 else 0.0)
+                                                  for s, c in e.spp.clock_m.items()}))
+              for k, e in enumerate(ge)]
+    for kind in ("static", "kinematic"):
+        ref = solve_graph(ge, kind, cfg)
+        sol = solve_graph(jumped, kind, cfg)
+        # 5 cm: the restarted chain only loses the one transition across the step (2.3 cm
+        # measured), where an unhandled 300 km step would wreck the solution
+        np.testing.assert_allclose(sol.r_smoothed_e_m, ref.r_smoothed_e_m, rtol=0, atol=0.05)
+        assert abs(sol.clock_smoothed_m[30] - sol.clock_smoothed_m[29] - step) < 100.0
