@@ -64,7 +64,7 @@ def _skyplot(out, spp):
     for sat, pts in sorted(tracks.items()):
         a = np.array(pts)
         zen = 90.0 - np.degrees(a[:, 1])
-        ax.plot(a[:, 0], zen, lw=2)
+        ax.plot(a[:, 0], zen, lw=2, marker="o", markevery=[-1], ms=3)
         ax.annotate(sat, (a[-1, 0], zen[-1]), fontsize=7)
     ax.set_rlim(0, 90)
     ax.set_rticks([0, 30, 60, 80])
@@ -81,9 +81,11 @@ def _residuals(out, spp, t0):
             continue
         for i in np.flatnonzero(e.used):
             per.setdefault(e.meas.sats[i], []).append((e.t_rx_s - t0, e.residual_m[i]))
-    for sat, pts in sorted(per.items()):
+    cmap = plt.get_cmap("tab20")
+    for i, (sat, pts) in enumerate(sorted(per.items())):
         a = np.array(pts)
-        ax.plot(a[:, 0], a[:, 1], lw=0.8, label=sat)
+        ax.plot(a[:, 0], a[:, 1], lw=0.9, label=sat, color=cmap(i % 20),
+                ls="-" if sat[0] == "G" else "--")
     ax.set_xlabel("time since first epoch (s)")
     ax.set_ylabel("SPP post-fit residual (m)")
     ax.grid(alpha=0.3)

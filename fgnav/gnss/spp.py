@@ -38,6 +38,9 @@ __all__ = ["EpochMeasurements", "SppEpoch", "prepare_epoch", "model_epoch", "sol
 
 WAVELENGTH_L1_M = C_M_PER_S / 1575.42e6
 """GPS L1 / Galileo E1 carrier wavelength [m]."""
+PR_RANGE_M = (1.5e7, 4.5e7)
+"""Plausible pseudoranges of MEO satellites seen from near the earth [m] (GPS 20-26 Mm,
+Galileo 23-29 Mm, plus a receiver clock offset of up to a few ms)."""
 
 
 @dataclass
@@ -88,10 +91,13 @@ class SppEpoch:
 
 
 def prepare_epoch(obs: Observations, nav: Ephemerides, k: int) -> EpochMeasurements:
-    """Select ephemerides and compute satellite states at transmit time for epoch ``k``."""
+    """Select ephemerides and compute satellite states at transmit time for epoch ``k``.
+
+    Pseudoranges outside :data:`PR_RANGE_M` (a zero, a sign error, a wrapped value) are not
+    used; satellites without a usable ephemeris are listed in ``no_ephemeris``."""
     t = float(obs.t_gps_s[k])
     pr = obs.pr_m[k]
-    ok = np.isfinite(pr)
+    ok = np.isfinite(pr) & (pr > PR_RANGE_M[0]) & (pr < PR_RANGE_M[1])
     sats, idx, missing = [], [], []
     for j in np.flatnonzero(ok):
         i = ephm.select(nav, obs.sats[j], t)
