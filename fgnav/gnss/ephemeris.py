@@ -28,7 +28,7 @@ __all__ = ["GM_GPS_M3_PER_S2", "GM_GAL_M3_PER_S2", "OMEGA_E_GNSS_RAD_PER_S", "MA
 GM_GPS_M3_PER_S2 = 3.986005e14
 """Earth's gravitational constant of the GPS ICD [m^3/s^2] (IS-GPS-200 Table 20-IV)."""
 GM_GAL_M3_PER_S2 = 3.986004418e14
-"""Earth's gravitational constant of the Galileo ICD [m^3/s^2] (OS SIS ICD Table 59)."""
+"""Earth's gravitational constant of the Galileo ICD [m^3/s^2] (OS SIS ICD 5.1.1)."""
 OMEGA_E_GNSS_RAD_PER_S = 7.2921151467e-5
 """Earth rotation rate of both ICDs [rad/s]."""
 MAX_AGE_S = {"G": 7200.0, "E": 14400.0}

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+import georinex
 import numpy as np
 
 __all__ = ["RinexError", "Observations", "Ephemerides", "read_obs", "read_nav",
@@ -201,8 +202,6 @@ def _check_nav_complete(path: Path) -> None:
 
 
 def _load(path: Path, **kw):
-    import georinex
-
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -15,8 +15,9 @@ pseudorange* ``pc_m``.
 Fault detection: after convergence the weighted residual sum of squares is tested against the
 chi-square quantile (1 - alpha, n - m degrees of freedom); on failure and with n - m >= 2 the
 observation of the largest standardised residual w_i / sqrt(sigma_i^2 - (H P H^T)_ii) is
-excluded and the epoch solved again (RAIM-FDE, Kaplan & Hegarty 2017 sec. 7.5), until the
-test passes or the redundancy is 1.
+excluded and the epoch solved again, until the test passes or the redundancy is 1 (the
+residual chi-square test of Brown 1992, "A baseline GPS RAIM scheme", NAVIGATION 39(3), with
+Baarda's 1968 data snooping for the exclusion).
 """
 
 from __future__ import annotations

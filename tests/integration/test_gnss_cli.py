@@ -209,3 +209,19 @@ def test_epochs_with_too_few_satellites_are_reported(tmp_path):
     kin = _row(rep, "graph-kinematic", "smoothed")
     assert kin["n_epochs"] == 60 and kin["rmse_h_m"] < 1.5
     assert np.isfinite(kin["rmse_v_m"])
+
+
+def test_galileo_observed_without_galileo_ephemeris_runs_on_gps(tmp_path):
+    head, body = _header_and_body(NAV)
+    gps = []
+    for i in range(0, len(body), 8):
+        if body[i].startswith("G"):
+            gps += body[i: i + 8]
+    nav_g = tmp_path / "gps.P"
+    nav_g.write_text("".join(head + gps))
+    rc, rep, _ = _run(tmp_path, "--systems", "GE", nav=nav_g)
+    assert rc == 0
+    assert rep["satellites_without_ephemeris"] == ["E01", "E03", "E07", "E08", "E13", "E15",
+                                                   "E21", "E26", "E27"]
+    assert rep["galileo_isb_m"] is None
+    assert _row(rep, "spp", "causal")["rmse_h_m"] < 1.5
