@@ -129,6 +129,41 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def _floats(text: str, n: int, option: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != n:
+        raise ConfigError(option, f"expected {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def cmd_fuse(args) -> int:
+    from fgnav.apps.fuse import PIPELINES, run_fuse
+
+    if args.pipelines == "list":
+        for name, (est, kernel, modes) in PIPELINES.items():
+            print(f"{name:14s} {est} with fix kernel {kernel}; rows: {', '.join(modes)}")
+        return 0
+    gap = None if args.gap is None else _floats(args.gap, 2, "--gap")
+    origin = None if args.origin is None else _floats(args.origin, 3, "--origin")
+    report = run_fuse(args.imu_file, args.fixes_file, every=args.every, offset=args.offset,
+                      pipelines=args.pipelines, out=args.out, gap=gap,
+                      imu_metadata=args.imu_metadata, fix_sd_m=args.fix_sd_m,
+                      origin_lla_deg=origin, figures=args.figures,
+                      progress=_stderr_progress(not args.quiet))
+    for p in report["pipelines"]:
+        s = p["held_out"]
+        if not s["n"]:
+            print(f"{p['name']:12s} {p['mode']:8s} held-out n=0")
+            continue
+        print(f"{p['name']:12s} {p['mode']:8s} held-out n={s['n']}: rmse_h {s['rmse_h_m']:.3f} m,"
+              f" p95 {s['p95_h_m']:.3f}, max {s['max_h_m']:.3f}, rmse_v {s['rmse_v_m']:.3f}")
+    print(f"wrote {args.out}/report.json")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     try:
         n = int(text)
@@ -216,6 +251,37 @@ def build_parser() -> argparse.ArgumentParser:
                     help="UWB epochs timed for classic vs improved RWGH (default 200)")
     pb.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     pb.set_defaults(func=cmd_bench)
+
+    pf = sub.add_parser(
+        "fuse",
+        help="loosely coupled IMU + position fixes on a real log (default: gtsam's KITTI log)",
+        description="Fuse an IMU log with position fixes (factor graph and EKF), using only fix"
+        " i with i %% EVERY == OFFSET and scoring on the others. Files: KITTI format or the"
+        " generic CSV of fgnav/measurements/imufix.py; 'kitti' = the files shipped with gtsam."
+        " See docs/fuse.md.",
+    )
+    pf.add_argument("imu_file", nargs="?", default="kitti", help="IMU log (default kitti)")
+    pf.add_argument("fixes_file", nargs="?", default="kitti",
+                    help="position fixes (default kitti)")
+    pf.add_argument("--every", type=_positive_int, default=10, metavar="K",
+                    help="use fix i iff i %% K == J (default 10)")
+    pf.add_argument("--offset", type=int, default=0, metavar="J", help="(default 0)")
+    pf.add_argument("--gap", default=None, metavar="START,DURATION",
+                    help="also hold out every fix in [START, START+DURATION) s after the"
+                    " first fix")
+    pf.add_argument("--pipelines", default=None,
+                    help="comma-separated (graph:none, graph:huber, ekf:none, ...), 'all', or"
+                    " 'list'")
+    pf.add_argument("--imu-metadata", default=None, metavar="FILE",
+                    help="IMU noise in KITTI metadata format (default: gtsam's, kitti IMU only)")
+    pf.add_argument("--fix-sd-m", type=float, default=0.1, metavar="M",
+                    help="fix 1-sigma per axis [m] when the fix file has none (default 0.1)")
+    pf.add_argument("--origin", default=None, metavar="LAT,LON,H",
+                    help="fix-frame origin [deg, deg, m] (default: Karlsruhe, for kitti)")
+    pf.add_argument("--out", type=Path, default=Path("fuse-out"), help="output folder")
+    pf.add_argument("--no-figures", dest="figures", action="store_false", help="skip the PNGs")
+    pf.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
+    pf.set_defaults(func=cmd_fuse)
     return p
 
 

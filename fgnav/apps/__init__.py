@@ -1,0 +1,1 @@
+"""Applications: end-to-end commands built on the estimators (protocol, scoring, reports)."""
