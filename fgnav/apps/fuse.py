@@ -21,7 +21,6 @@ recorded). Reasons and measured results: ``docs/fuse.md``.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ from fgnav.apps.fuse_report import markdown, write_figures
 from fgnav.atomic import atomic_write
 from fgnav.ekf.loose import run_loose_ekf
 from fgnav.graph.loose import GRAPH_KERNELS, example_data_file, run_loose_graph
+from fgnav.jsonio import write_json
 from fgnav.measurements.imufix import DataError, PositionFixes, load_fixes, load_imu
 from fgnav.measurements.imustream import load_kitti_imu_metadata, make_problem
 
@@ -261,4 +261,4 @@ def _write_outputs(out: Path, report, rows, fixes, out_idx, used, in_gap, figure
     if figures:
         report["figures"] = write_figures(out, rows, fixes, out_idx, used, in_gap)
     atomic_write(out / "report.md", lambda fh: fh.write(markdown(report)))
-    atomic_write(out / "report.json", lambda fh: json.dump(report, fh, indent=2))
+    write_json(out / "report.json", report)
