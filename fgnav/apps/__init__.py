@@ -1,2 +1,2 @@
 """Applications: commands built on the library layers (each a typed ``run_*`` function that
-``fgnav.cli`` calls with explicit arguments)."""
+``fgnav.cli`` calls with explicit arguments; protocol, scoring, reports)."""

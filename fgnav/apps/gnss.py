@@ -30,6 +30,7 @@ import fgnav
 from fgnav import geodesy
 from fgnav.apps import gnss_plots
 from fgnav.atomic import atomic_write
+from fgnav.errors import DataError
 from fgnav.gnss.config import GnssConfig, GnssConfigError, parse_overrides
 from fgnav.gnss.rinex import RinexError, gps_week_tow, read_nav, read_obs
 from fgnav.gnss.spp import graph_epochs, run_spp
@@ -38,7 +39,7 @@ from fgnav.graph.gnss import solve_graph
 __all__ = ["GnssError", "GNSS_ERRORS", "parse_marker", "run_gnss", "score"]
 
 
-class GnssError(ValueError):
+class GnssError(DataError):
     """Unusable input of ``fgnav gnss`` (one-line message)."""
 
 

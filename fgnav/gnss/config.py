@@ -8,14 +8,23 @@ import math
 import tomllib
 from dataclasses import dataclass, fields, replace
 
+from fgnav.errors import ConfigError
+
 __all__ = ["GnssConfig", "GnssConfigError", "parse_overrides", "KERNEL_NAMES"]
 
 KERNEL_NAMES = ("none", "huber", "cauchy", "dcs", "tukey", "gm")
 """Robust kernels on pseudorange factors (``none``: Gaussian)."""
 
 
-class GnssConfigError(ValueError):
+class GnssConfigError(ConfigError):
     """A bad ``gnss.*`` key or value (the message names the key)."""
+
+    def __init__(self, message: str):
+        super().__init__("gnss", message)
+        self.args = (message,)
+
+    def __str__(self) -> str:
+        return self.args[0]
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,8 @@ from pathlib import Path
 import georinex
 import numpy as np
 
+from fgnav.errors import DataError
+
 __all__ = ["RinexError", "Observations", "Ephemerides", "read_obs", "read_nav",
            "GPS_EPOCH", "SYSTEM_CODES", "to_gps_seconds", "gps_week_tow"]
 
@@ -42,7 +44,7 @@ _NAV_FIELDS = ("SVclockBias", "SVclockDrift", "SVclockDriftRate", "Crs", "DeltaN
 _RECORD_LINES = {"G": 8, "E": 8, "J": 8, "C": 8, "I": 8, "R": 4, "S": 4}
 
 
-class RinexError(ValueError):
+class RinexError(DataError):
     """A RINEX file that cannot be used (one-line message naming the file and the reason)."""
 
 

@@ -14,13 +14,14 @@ from __future__ import annotations
 import re
 from collections.abc import Callable
 
+from fgnav.errors import SolverError
 from fgnav.graph import keys as K
 from fgnav.graph.store import FactorStore
 
 __all__ = ["GraphFailure", "Diverged", "key_from_message", "failure_event", "solve_keyframe"]
 
 
-class GraphFailure(RuntimeError):
+class GraphFailure(SolverError):
     """The graph could not be solved even after the documented recovery steps."""
 
 

@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator
 from distributed import Client, LocalCluster, as_completed
 from tqdm import tqdm
 
+from fgnav.errors import ConfigError
 from fgnav.sweep.grid import Task
 from fgnav.sweep.tasks import dask_failure_record, run_task
 
@@ -33,8 +34,15 @@ CONNECT_TIMEOUT_S = 8.0
 """How long to try to reach a scheduler given by address [s]."""
 
 
-class SchedulerError(RuntimeError):
+class SchedulerError(ConfigError):
     """The Dask scheduler given by address is malformed, unreachable or not a scheduler."""
+
+    def __init__(self, message: str):
+        super().__init__("--scheduler", message)
+        self.args = (message,)
+
+    def __str__(self) -> str:
+        return self.args[0]
 
 
 def default_workers() -> int:
