@@ -8,7 +8,9 @@ line naming the key and the reason and exit with status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,11 +19,20 @@ from fgnav.apps.fuse import run_fuse
 from fgnav.bench import bench_to_file, format_summary
 from fgnav.config import EstimatorConfig
 from fgnav.errors import ConfigError, FgnavError
-from fgnav.experiment import check_warmup, describe_dataset, run
-from fgnav.measurements import load_dataset, save_dataset
+from fgnav.experiment import (
+    check_warmup,
+    default_out_dir,
+    describe_dataset,
+    run,
+    shape_of_dataset,
+    shape_of_scenario,
+)
+from fgnav.measurements import load_dataset, npz_path, save_dataset
+from fgnav.outputs import check_output_file, check_writable_dir
 from fgnav.pipelines import catalogue, resolve_names
+from fgnav.pipelines.checks import check_fit
 from fgnav.scenario import load_scenario, parse_override
-from fgnav.sim import simulate
+from fgnav.sim import check_memory, simulate
 
 EXIT_CONFIG = 2
 
@@ -65,9 +76,11 @@ def _stderr_progress(enabled: bool):
 
 def cmd_simulate(args) -> int:
     scenario = _load(args)
+    out = check_output_file(npz_path(args.output), "--output")
+    check_memory(scenario)
     say = _stderr_progress(not args.quiet and sys.stderr.isatty())
     ds = simulate(scenario, progress=say)
-    path = save_dataset(ds, args.output)
+    path = save_dataset(ds, out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     print(describe_dataset(ds))
     return 0
@@ -86,19 +99,27 @@ def cmd_run(args) -> int:
         if args.seed is not None or args.duration is not None:
             raise ConfigError("dataset", "--seed and --duration choose what to simulate; a"
                               " recorded dataset has neither (drop them)")
+        if args.out is not None:
+            check_writable_dir(args.out, "--out")
         ds = load_dataset(args.dataset)
         base = ds.scenario.estimators if ds.scenario is not None else EstimatorConfig()
         config = base.with_overrides([parse_override(o) for o in args.overrides])
         names = resolve_names(args.pipelines, truth=ds.truth is not None)
+        check_fit(names, config, shape_of_dataset(ds))
+        out = args.out
     else:
         scenario = _load(args)
         names = resolve_names(args.pipelines)
         check_warmup(scenario.duration_s, "duration_s")
-        ds = simulate(scenario, progress=say)
         config = scenario.estimators
+        check_fit(names, config, shape_of_scenario(scenario))
+        out = args.out if args.out is not None else default_out_dir(scenario)
+        check_writable_dir(out, "--out")
+        check_memory(scenario)
+        ds = simulate(scenario, progress=say)
     check_warmup(float(ds.t_gnss_s[-1]) if ds.t_gnss_s.size else 0.0, "dataset")
     print(describe_dataset(ds))
-    outcome = run(ds, names, config, out=args.out, exponent_sweep_table=args.exponent_sweep,
+    outcome = run(ds, names, config, out=out, exponent_sweep_table=args.exponent_sweep,
                   figures=args.figures, progress=tty, say=say)
     md = outcome.markdown
     print()
@@ -123,6 +144,8 @@ def cmd_bench(args) -> int:
     say = _stderr_progress(not args.quiet)
     scenario = _load(args)  # default thesis_8sats
     check_warmup(scenario.duration_s, "duration_s")
+    check_output_file(args.out, "--out")
+    check_memory(scenario)
     names = resolve_names(args.pipelines) if args.pipelines else None
     doc = bench_to_file(scenario, args.out, pipelines=names, rwgh_epochs=args.rwgh_epochs,
                         progress=say)
@@ -318,14 +341,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _terminate(signum, frame):
+    """SIGTERM: unwind like Ctrl-C, so atomic writes remove their temporary files."""
+    raise SystemExit(128 + signum)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command != "sweep" and threading.current_thread() is threading.main_thread():
+        # sweeps manage their own workers' signals (fgnav.sweep.cluster)
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.func(args) or 0)
     except FgnavError as exc:
         print(f"fgnav: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except OSError as exc:  # e.g. a disk filling up mid-run: the atomic writes left nothing
+        where = f" '{exc.filename}'" if exc.filename else ""
+        print(f"fgnav: error: cannot write{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("fgnav: interrupted", file=sys.stderr)
         return 130

@@ -24,13 +24,17 @@ from fgnav.errors import ConfigError
 from fgnav.measurements import Dataset
 from fgnav.metrics import DEFAULT_WARMUP_S, nlos_scores, position_metrics
 from fgnav.nlos.processors import Rwgh
+from fgnav.outputs import RunFolder, check_writable_dir
 from fgnav.pipelines import PipelineResult, RunContext, get
+from fgnav.pipelines.checks import RunShape
+from fgnav.plots import write_figures
 from fgnav.report import render_markdown, write_report
-from fgnav.scenario import scenario_to_dict
+from fgnav.scenario import Scenario, scenario_to_dict
 from fgnav.solution import Solution
 
 __all__ = ["run", "run_pipelines", "build_report", "describe_dataset", "exponent_sweep",
-           "RunOutcome", "check_warmup"]
+           "RunOutcome", "check_warmup", "shape_of_dataset", "shape_of_scenario",
+           "default_out_dir", "RUN_OUTPUTS"]
 
 
 def describe_dataset(ds: Dataset) -> str:
@@ -60,6 +64,26 @@ def describe_dataset(ds: Dataset) -> str:
         f" host speed {speed.min():.0f}-{speed.max():.0f} m/s",
     ]
     return "\n".join(lines)
+
+
+def _rate_hz(t_s) -> float:
+    return round(1.0 / float(np.median(np.diff(t_s))), 6) if len(t_s) > 1 else float("nan")
+
+
+def shape_of_dataset(ds: Dataset) -> RunShape:
+    """The :class:`~fgnav.pipelines.checks.RunShape` of a dataset."""
+    return RunShape(n_wingmen=ds.n_wingmen, imu_rate_hz=ds.spec.imu_rate_hz,
+                    gnss_rate_hz=_rate_hz(ds.t_gnss_s), uwb_rate_hz=_rate_hz(ds.t_uwb_s))
+
+
+def shape_of_scenario(s: Scenario) -> RunShape:
+    """The :class:`~fgnav.pipelines.checks.RunShape` of the dataset ``s`` will simulate."""
+    return RunShape(n_wingmen=s.swarm.wingmen, imu_rate_hz=s.imu.rate_hz,
+                    gnss_rate_hz=s.gnss.rate_hz, uwb_rate_hz=s.uwb.rate_hz)
+
+
+RUN_OUTPUTS = ("report.json", "report.md", "*.png")
+"""Files ``fgnav run`` writes into its folder (a previous run's are removed first)."""
 
 
 def check_warmup(duration_s: float, key: str, warmup_s: float = DEFAULT_WARMUP_S) -> None:
@@ -178,9 +202,10 @@ class RunOutcome:
     status: int
 
 
-def default_out_dir(ds: Dataset) -> Path:
+def default_out_dir(ds_or_scenario) -> Path:
+    """``results/<scenario>-<seed>-<timestamp>`` (``results/run-<timestamp>`` without one)."""
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    s = ds.scenario
+    s = ds_or_scenario if isinstance(ds_or_scenario, Scenario) else ds_or_scenario.scenario
     return Path("results") / (f"{s.name}-{s.seed}-{stamp}" if s is not None else f"run-{stamp}")
 
 
@@ -204,6 +229,8 @@ def run(ds: Dataset, names: list[str], config: EstimatorConfig, *, out: Path | N
     figures : bool
         Write the PNG figures.
     """
+    out = Path(out) if out is not None else default_out_dir(ds)
+    check_writable_dir(out, "--out")
     summary = describe_dataset(ds)
     t0 = time.perf_counter()
     ctx = RunContext(ds, config)
@@ -216,10 +243,8 @@ def run(ds: Dataset, names: list[str], config: EstimatorConfig, *, out: Path | N
         report["exponent_sweep"] = exponent_sweep(ctx)
     report["total_runtime_s"] = time.perf_counter() - t0
     md = render_markdown(report, summary)
-    out = Path(out) if out is not None else default_out_dir(ds)
-    write_report(out, report, md)
-    if figures:
-        from fgnav.plots import write_figures
-
-        write_figures(out, ds, results, DEFAULT_WARMUP_S)
+    with RunFolder(out, "--out", RUN_OUTPUTS):
+        write_report(out, report, md)
+        if figures:
+            write_figures(out, ds, results, DEFAULT_WARMUP_S)
     return RunOutcome(report=report, markdown=md, out_dir=out, status=1 if failures else 0)

@@ -418,7 +418,11 @@ def load_scenario(
     """
     path = resolve_scenario_path(name_or_path or "thesis_8sats")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ScenarioError(str(path), "not a text file (a scenario is UTF-8 TOML)") from None
+    except OSError as exc:
+        raise ScenarioError(str(path), f"cannot read: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(str(path), f"malformed TOML: {exc}") from None
     data = apply_overrides(data, list(overrides or []))

@@ -13,7 +13,7 @@ from fgnav.measurements.dataset import (
     SensorSpec,
     Truth,
 )
-from fgnav.measurements.npzfile import convert_v1, load_dataset, save_dataset
+from fgnav.measurements.npzfile import convert_v1, load_dataset, npz_path, save_dataset
 
 __all__ = [
     "FORMAT_VERSION",
@@ -25,5 +25,6 @@ __all__ = [
     "Truth",
     "convert_v1",
     "load_dataset",
+    "npz_path",
     "save_dataset",
 ]

@@ -32,7 +32,7 @@ from fgnav.measurements.dataset import (
 )
 from fgnav.scenario import Scenario, scenario_from_dict, scenario_to_toml
 
-__all__ = ["save_dataset", "load_dataset", "convert_v1", "V1_NAMES"]
+__all__ = ["save_dataset", "load_dataset", "convert_v1", "V1_NAMES", "npz_path"]
 
 V1_NAMES: dict[str, str] = {
     "t_imu": "t_imu_s",
@@ -69,7 +69,8 @@ V1_NAMES: dict[str, str] = {
 """Version-1 array name -> version-2 name."""
 
 
-def _npz_path(path: str | os.PathLike) -> Path:
+def npz_path(path: str | os.PathLike) -> Path:
+    """``path`` with ``.npz`` appended when it has another (or no) suffix."""
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_suffix(path.suffix + ".npz") if path.suffix else path.with_suffix(".npz")
@@ -78,7 +79,7 @@ def _npz_path(path: str | os.PathLike) -> Path:
 
 def save_dataset(ds: Dataset, path: str | os.PathLike) -> Path:
     """Write ``ds`` to ``path`` (``.npz`` appended if missing) atomically; returns the path."""
-    path = _npz_path(path)
+    path = npz_path(path)
     payload = dict(ds.measurements())
     payload.update(ds.spec.as_arrays())
     if ds.truth is not None:

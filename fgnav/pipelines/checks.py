@@ -4,9 +4,10 @@
 
 * graph pipelines whose keyframe rate the sensor rates cannot carry
   (:meth:`fgnav.config.GraphSection.check_rates`);
-* RWGH pipelines whose smallest subset (``nlos.rwgh_min_subset``) exceeds the number of
-  wingmen, or whose subset enumeration per epoch exceeds :data:`MAX_RWGH_SOLVES` (classic RWGH
-  is exponential in the number of wingmen: 30 wingmen need ~1e9 solves per epoch);
+* RWGH pipelines whose smallest subset (``nlos.rwgh_min_subset``, at least 4 in 3D) exceeds
+  the number of wingmen, or whose subset enumeration per epoch exceeds :data:`MAX_RWGH_SOLVES`
+  (classic RWGH is exponential in the number of wingmen: 30 wingmen need ~1e9 solves per
+  epoch);
 * every pipeline when the swarm has no wingman to range to (except ``tc:none``).
 """
 
@@ -47,10 +48,11 @@ def check_fit(names: list[str], config: EstimatorConfig, shape: RunShape) -> Non
     for s in specs:
         if s.nlos not in ("rwgh", "irwgh"):
             continue
-        if m > shape.n_wingmen:
-            raise ConfigError("nlos.rwgh_min_subset", f"{m} is more than the {shape.n_wingmen}"
-                              f" wingmen: '{s.name}' could never form a subset (set it to at"
-                              f" most {shape.n_wingmen}, or drop the RWGH pipelines)")
+        need = max(m, 4)  # a 3D fix with a residual needs 4 ranges (docs/design.md D6)
+        if need > shape.n_wingmen:
+            raise ConfigError("nlos.rwgh_min_subset", f"'{s.name}' needs subsets of {need}"
+                              f" ranges and the swarm has {shape.n_wingmen} wingmen: RWGH"
+                              " cannot run (drop the RWGH pipelines, or fly more wingmen)")
         count = (classic_solve_count if s.nlos == "rwgh" else improved_solve_count)(
             shape.n_wingmen, max(m, 4))
         if count > MAX_RWGH_SOLVES:
