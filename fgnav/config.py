@@ -21,6 +21,8 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import numpy as np
+
 from fgnav.errors import ConfigError
 
 __all__ = [
@@ -202,8 +204,6 @@ class NlosConfig:
 
     def threshold_m(self, dT_s, sigma_uwb_m: float):
         """Lambda = 2 v_max dT + sigma_UWB + sigma_IMU [m] (thesis sec. 5.1)."""
-        import numpy as np
-
         return 2.0 * self.v_max_mps * np.asarray(dT_s) + sigma_uwb_m + self.sigma_ins_m
 
 

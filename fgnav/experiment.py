@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from fgnav import __version__
 from fgnav.config import EstimatorConfig
@@ -105,8 +106,6 @@ def run_pipelines(ctx: RunContext, names: list[str], *, progress: bool = False
         ``{"name", "status": "failed", "error"}`` for each pipeline that raised; the others
         still ran.
     """
-    from tqdm import tqdm
-
     results: list[PipelineResult] = []
     failures: list[dict] = []
     bar = tqdm(total=len(names), desc="pipelines", unit="pipeline", disable=not progress,

@@ -13,6 +13,7 @@ inclusive ``[min, max]`` pair and are stored as a ``(min, max)`` tuple.
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 import tomllib
@@ -369,8 +370,6 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 def apply_overrides(data: dict, overrides: list[str]) -> dict:
     """Apply ``KEY=VALUE`` overrides (dotted keys) to a nested dict, returning a new dict."""
-    import copy
-
     out = copy.deepcopy(data)
     for text in overrides:
         key, value = parse_override(text)

@@ -4,15 +4,15 @@ Everything here describes what sensors measured (and, optionally, the truth that
 estimator, simulator or solver lives in this layer.
 """
 
-from fgnav.measurements.dataset import (
+from fgnav.measurements.contract import (
     FORMAT_VERSION,
     MEASUREMENT_ARRAYS,
     SPEC_FIELDS,
     TRUTH_ARRAYS,
-    Dataset,
     SensorSpec,
     Truth,
 )
+from fgnav.measurements.dataset import Dataset
 from fgnav.measurements.npzfile import convert_v1, load_dataset, npz_path, save_dataset
 
 __all__ = [

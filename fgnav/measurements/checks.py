@@ -15,12 +15,14 @@ Every rule raises :class:`fgnav.errors.DataError` naming the array (or spec fiel
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import numpy as np
 
 from fgnav.errors import DataError
+from fgnav.measurements.contract import MEASUREMENT_ARRAYS, TRUTH_ARRAYS, SensorSpec
 
-__all__ = ["check_dataset", "check_shapes"]
+__all__ = ["check_dataset", "check_shapes", "check_provenance"]
 
 _TIME_TOL_S = 1e-6  # 1 us: sensor epochs are matched to IMU samples by index, never by float
 
@@ -95,8 +97,6 @@ def _on_imu_samples(name: str, t: np.ndarray, t_imu: np.ndarray, dt: float) -> N
 
 
 def _check_spec(spec) -> None:
-    from dataclasses import fields
-
     for f in fields(spec):
         v = np.asarray(getattr(spec, f.name), dtype=float)
         key = f"spec_{f.name}"
@@ -110,8 +110,6 @@ def _check_spec(spec) -> None:
 
 def check_dataset(ds) -> None:
     """Validate a :class:`~fgnav.measurements.dataset.Dataset` (rules: module docstring)."""
-    from fgnav.measurements.dataset import MEASUREMENT_ARRAYS, TRUTH_ARRAYS, SensorSpec
-
     arrays = ds.measurements()
     sizes = check_shapes(arrays, MEASUREMENT_ARRAYS)
     for name, a in arrays.items():
@@ -166,3 +164,49 @@ def check_dataset(ds) -> None:
         check_shapes(t_arrays, TRUTH_ARRAYS, dict(sizes))
         for name, a in t_arrays.items():
             _dtype(name, a, np.bool_ if name == "truth_uwb_nlos" else np.float64)
+
+
+def check_provenance(ds) -> None:
+    """The simulator's scenario stored with a dataset agrees with what its arrays show.
+
+    Refuses (:class:`DataError` naming the scenario key and the array) a scenario whose swarm
+    size, IMU / GNSS / UWB rates, duration or visible-satellite counts contradict the arrays:
+    reports take these from the scenario (e.g. the thesis table of the host's satellite count).
+    """
+    s = ds.scenario
+    if s is None:
+        return
+
+    def rate(t) -> float:
+        return 1.0 / float(np.median(np.diff(t))) if t.size > 1 else float("nan")
+
+    def differ(a: float, b: float) -> bool:
+        return np.isfinite(a) and abs(a - b) > 1e-6 * max(abs(b), 1.0)
+
+    problems = []
+    if s.n_uavs != ds.n_uavs:
+        problems.append(f"swarm.wingmen = {s.swarm.wingmen} but the arrays hold"
+                        f" {ds.n_wingmen} wingmen")
+    if differ(ds.spec.imu_rate_hz, s.imu.rate_hz) or differ(rate(ds.t_imu_s), s.imu.rate_hz):
+        problems.append(f"imu.rate_hz = {s.imu.rate_hz:g} but 't_imu_s' is sampled at"
+                        f" {rate(ds.t_imu_s):g} Hz")
+    if differ(rate(ds.t_gnss_s), s.gnss.rate_hz):
+        problems.append(f"gnss.rate_hz = {s.gnss.rate_hz:g} but 't_gnss_s' is at"
+                        f" {rate(ds.t_gnss_s):g} Hz")
+    if differ(rate(ds.t_uwb_s), s.uwb.rate_hz):
+        problems.append(f"uwb.rate_hz = {s.uwb.rate_hz:g} but 't_uwb_s' is at"
+                        f" {rate(ds.t_uwb_s):g} Hz")
+    span = float(ds.t_imu_s[-1] - ds.t_imu_s[0])
+    if abs(span - s.duration_s) > 1.5 / s.imu.rate_hz:
+        problems.append(f"duration_s = {s.duration_s:g} but the IMU samples span {span:g} s")
+    tracked = np.isfinite(ds.gnss_pr_m).sum(axis=-1)  # (U, E)
+    if tracked.size:
+        if tracked[0].max() > s.gnss.host_visible:
+            problems.append(f"gnss.host_visible = {s.gnss.host_visible} but the host tracks up"
+                            f" to {tracked[0].max()} satellites in 'gnss_pr_m'")
+        if ds.n_wingmen and tracked[1:].max() > s.gnss.wingman_visible:
+            problems.append(f"gnss.wingman_visible = {s.gnss.wingman_visible} but a wingman"
+                            f" tracks up to {tracked[1:].max()} satellites in 'gnss_pr_m'")
+    if problems:
+        raise DataError("the dataset's embedded scenario contradicts its arrays: "
+                        + "; ".join(problems))

@@ -22,14 +22,14 @@ import numpy as np
 
 from fgnav.atomic import atomic_write
 from fgnav.errors import ConfigError, DataError
-from fgnav.measurements.dataset import (
+from fgnav.measurements.contract import (
     FORMAT_VERSION,
     MEASUREMENT_ARRAYS,
     TRUTH_ARRAYS,
-    Dataset,
     SensorSpec,
     Truth,
 )
+from fgnav.measurements.dataset import Dataset
 from fgnav.scenario import Scenario, scenario_from_dict, scenario_to_toml
 
 __all__ = ["save_dataset", "load_dataset", "convert_v1", "V1_NAMES", "npz_path"]
