@@ -99,14 +99,13 @@ def cmd_run(args) -> int:
         if args.seed is not None or args.duration is not None:
             raise ConfigError("dataset", "--seed and --duration choose what to simulate; a"
                               " recorded dataset has neither (drop them)")
-        if args.out is not None:
-            check_writable_dir(args.out, "--out")
         ds = load_dataset(args.dataset)
         base = ds.scenario.estimators if ds.scenario is not None else EstimatorConfig()
         config = base.with_overrides([parse_override(o) for o in args.overrides])
         names = resolve_names(args.pipelines, truth=ds.truth is not None)
         check_fit(names, config, shape_of_dataset(ds))
-        out = args.out
+        out = args.out if args.out is not None else default_out_dir(ds)
+        check_writable_dir(out, "--out")
     else:
         scenario = _load(args)
         names = resolve_names(args.pipelines)
@@ -125,6 +124,8 @@ def cmd_run(args) -> int:
     print()
     print(md[md.index("Host position errors"):])
     print(f"wrote {outcome.out_dir}/ (report.json, report.md)")
+    for w in outcome.report["warnings"]:
+        print(f"fgnav: warning: {w}", file=sys.stderr)
     failed = [p["name"] for p in outcome.report["pipelines"] if p.get("status") == "failed"]
     if failed:
         print(f"fgnav: {len(failed)} pipeline(s) failed: {', '.join(failed)} (see report.md)",

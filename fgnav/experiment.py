@@ -22,6 +22,7 @@ from fgnav import __version__
 from fgnav.config import EstimatorConfig
 from fgnav.ekf import run_cooperative
 from fgnav.errors import ConfigError
+from fgnav.health import dataset_warnings, solution_health
 from fgnav.measurements import Dataset
 from fgnav.metrics import DEFAULT_WARMUP_S, nlos_scores, position_metrics
 from fgnav.nlos.processors import Rwgh
@@ -149,6 +150,7 @@ def _row(ds: Dataset, r: PipelineResult, warmup_s: float) -> dict:
             row["rwgh_epochs_rejected"] = int(r.record.rejected.sum())
     if r.host.info.get("failures"):
         row["failures"] = r.host.info["failures"]
+    row["health"] = solution_health(ds, r.host, r.uavs)
     return row
 
 
@@ -158,6 +160,10 @@ def build_report(ds: Dataset, results: list[PipelineResult], ctx: RunContext, *,
     """The ``report.json`` document (schema: ``docs/pipelines.md``)."""
     s = ds.scenario
     truth = ds.truth is not None
+    rows = [_row(ds, r, warmup_s) for r in results]
+    warnings = dataset_warnings(ds)
+    warnings += [f"{r['name']} ({r['mode']}): {w}" for r in rows for w in r["health"]["warnings"]]
+    warnings += [f"{f['name']}: failed: {f['error']}" for f in failures or []]
     return {
         "fgnav_version": __version__,
         "scenario": scenario_to_dict(s) if s is not None else None,
@@ -170,7 +176,8 @@ def build_report(ds: Dataset, results: list[PipelineResult], ctx: RunContext, *,
                        " origin" if truth else "no truth was given: solutions are not scored;"
                        " rows give the epochs and the position sigma each solution claims"),
         "shared": {"wingmen_ekf_runtime_s": ctx.wingmen_runtime_s},
-        "pipelines": [_row(ds, r, warmup_s) for r in results] + list(failures or []),
+        "warnings": warnings,
+        "pipelines": rows + list(failures or []),
     }
 
 

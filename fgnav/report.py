@@ -164,6 +164,8 @@ def render_markdown(report: dict, dataset_summary: str) -> str:
         " table gives each solution's epochs and the position 1-sigma it claims.",
         "",
     ]
+    if report.get("warnings"):
+        lines += ["## Warnings", "", *[f"* {w}" for w in report["warnings"]], ""]
     for t in thesis_style_tables(report):
         lines += [t, ""]
     lines += ["## All pipelines", "", format_pipeline_table(report["pipelines"]), ""]
