@@ -20,6 +20,7 @@ from pathlib import Path
 
 from fgnav import __version__
 from fgnav.jsonio import write_json
+from fgnav.outputs import RunFolder
 from fgnav.scenario import ScenarioError
 from fgnav.sweep.aggregate import Aggregate, aggregate, write_aggregates
 from fgnav.sweep.cluster import SchedulerError, run_on_dask
@@ -135,11 +136,19 @@ def execute_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
     SchedulerError
         ``scheduler`` cannot be reached.
     """
+    out_dir = Path(out_dir)
+    # One sweep per folder at a time; the records of earlier runs are what it resumes from.
+    with RunFolder(out_dir, "--out", owned=()):
+        return _execute_locked(spec, out_dir, workers=workers, scheduler=scheduler,
+                               retry_failed=retry_failed, figures=figures, progress=progress,
+                               say=say, warn=warn)
+
+
+def _execute_locked(spec, out_dir, *, workers, scheduler, retry_failed, figures, progress, say,
+                    warn) -> SweepOutcome:
     say = say or (lambda _msg: None)
     warn = warn or _stderr
-    out_dir = Path(out_dir)
     tasks = expand_tasks(spec)
-    out_dir.mkdir(parents=True, exist_ok=True)
     _write_manifest(out_dir, spec, tasks)
     done = load_records(out_dir)
     todo = [t for t in tasks if t.task_id not in done

@@ -433,3 +433,29 @@ def test_sigterm_during_simulate_leaves_no_temporary(tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM
     assert not list(tmp_path.iterdir()), list(tmp_path.iterdir())
     assert b"Traceback" not in proc.stderr.read()
+
+
+def test_two_sweeps_cannot_share_a_folder(tmp_path, capsys):
+    from fgnav.outputs import RunFolder
+
+    out = tmp_path / "sw"
+    with RunFolder(out, "--out", ()):
+        _refused(capsys, ["sweep", "sweep_quick", "--out", str(out), "--workers", "1", "-q"],
+                 "in use")
+    assert not (out / "records").exists()
+
+
+def test_rwgh_epochs_without_enough_ranges_are_dropped_and_counted(small, tmp_path):
+    """Epochs with fewer valid ranges than a 3D residual-weighted fix needs are dropped (never
+    passed through raw) and counted in the report."""
+    arrays = dict(small[1])
+    r = arrays["uwb_range_m"].copy()
+    r[3:, 100:200] = np.nan  # 3 of 9 links left for 100 epochs
+    arrays["uwb_range_m"] = r
+    p = _write(tmp_path, arrays)
+    out = tmp_path / "o"
+    assert main(["run", "--dataset", str(p), "--pipelines", "ekf:rwgh,ekf:irwgh", "--out",
+                 str(out), "-q", "--no-figures"]) == 0
+    rows = json.loads((out / "report.json").read_text())["pipelines"]
+    for row in rows:
+        assert row["rwgh_epochs_rejected"] >= 100, row["name"]
