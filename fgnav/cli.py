@@ -76,6 +76,7 @@ def _stderr_progress(enabled: bool):
 
 def cmd_simulate(args) -> int:
     scenario = _load(args)
+    check_output_file(args.output, "--output")
     out = check_output_file(npz_path(args.output), "--output")
     check_memory(scenario)
     say = _stderr_progress(not args.quiet and sys.stderr.isatty())

@@ -48,6 +48,8 @@ def check_writable_dir(path: Path, option: str) -> None:
 
 def check_output_file(path: str | os.PathLike, option: str) -> Path:
     """Refuse a file target we cannot (or must not) replace; creates its folder."""
+    if not str(path).strip():
+        raise ConfigError(option, "empty file name")
     path = Path(path)
     if path.exists() or path.is_symlink():
         st = os.stat(path) if path.exists() else None

@@ -98,6 +98,8 @@ def convert_v1(data: dict[str, np.ndarray], scenario: Scenario) -> dict[str, np.
 
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    if path.is_dir():
+        raise DataError(f"cannot read dataset '{path}': it is a folder, not a .npz file")
     if not path.is_file():
         raise DataError(f"cannot read dataset '{path}': no such file")
     try:

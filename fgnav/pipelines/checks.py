@@ -2,6 +2,7 @@
 
 :func:`check_fit` refuses, with a :class:`~fgnav.errors.ConfigError` naming the keys:
 
+* a covariance rate ``ekf.cov_rate_hz`` that does not divide the IMU rate;
 * graph pipelines whose keyframe rate the sensor rates cannot carry
   (:meth:`fgnav.config.GraphSection.check_rates`);
 * RWGH pipelines whose smallest subset (``nlos.rwgh_min_subset``, at least 4 in 3D) exceeds
@@ -41,6 +42,12 @@ def check_fit(names: list[str], config: EstimatorConfig, shape: RunShape) -> Non
     """Refuse pipelines ``names`` that cannot run on ``shape`` with ``config`` (rules above)."""
     cat = catalogue()
     specs = [cat[n] for n in names]
+    cov_hz = config.ekf.cov_rate_hz
+    if cov_hz > 0.0:  # every pipeline runs an EKF (the host's, or the wingmen's shared ones)
+        n = shape.imu_rate_hz / cov_hz
+        if n < 1.0 - 1e-9 or abs(n - round(n)) > 1e-9:
+            raise ConfigError("ekf.cov_rate_hz", f"{cov_hz:g} Hz must divide the IMU rate"
+                              f" ({shape.imu_rate_hz:g} Hz, imu.rate_hz)")
     graphs = [s for s in specs if s.estimator in GRAPH_ESTIMATORS]
     if graphs:
         config.graph.check_rates(shape.imu_rate_hz, shape.gnss_rate_hz, shape.uwb_rate_hz)

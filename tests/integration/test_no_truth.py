@@ -49,7 +49,10 @@ def test_measurements_only_run_reports_no_truth(log_file, tmp_path, capsys):
     for p in rep["pipelines"]:
         assert p["status"] == "ok", p
         assert "rmse_3d_m" not in p["host"] and p["host"]["n_epochs"] > 0
-        assert p["host"]["pos_sd_3d_m_mean"] > 0.0
+        if p["mode"] == "causal":  # smoothed rows carry no covariances (null)
+            assert p["host"]["pos_sd_3d_m_mean"] > 0.0
+        # residual consistency, truth-free: pseudorange chi2/dof near 1 for a sane solution
+        assert 0.2 < p["health"]["gnss_chi2_dof_median"] < 9.0, p["name"]
     assert "no truth was given" in (out / "report.md").read_text()
     assert (out / "trajectory.png").is_file()
 
