@@ -459,3 +459,21 @@ def test_rwgh_epochs_without_enough_ranges_are_dropped_and_counted(small, tmp_pa
     rows = json.loads((out / "report.json").read_text())["pipelines"]
     for row in rows:
         assert row["rwgh_epochs_rejected"] >= 100, row["name"]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["simulate", "quick", "-o", ""], "--output"),
+    (["run", "quick", "--duration", "70", "--set", "ekf.cov_rate_hz=7"], "ekf.cov_rate_hz"),
+    (["run", "quick", "--duration", "0"], "duration_s"),
+    (["run", "quick", "--set", "duration_s=nan"], "duration_s"),
+    (["run", "quick", "--set", "a.b.c=1"], "'a'"),
+    (["run", "quick", "--set", "gnss=3"], "gnss"),
+    (["run", "quick", "--set", "uwb.sigma_m=true"], "uwb.sigma_m"),
+    (["run", "quick", "--pipelines", ","], "pipelines"),
+])
+def test_more_config_cases(capsys, argv, needle):
+    _refused(capsys, argv, needle)
+
+
+def test_a_folder_given_as_dataset(tmp_path, capsys):
+    _refused(capsys, ["run", "--dataset", str(tmp_path)], "folder")
