@@ -477,3 +477,21 @@ def test_more_config_cases(capsys, argv, needle):
 
 def test_a_folder_given_as_dataset(tmp_path, capsys):
     _refused(capsys, ["run", "--dataset", str(tmp_path)], "folder")
+
+
+def test_a_full_disk_mid_run_fails_cleanly(small, tmp_path, capsys, monkeypatch):
+    """The disk fills while the report is written: one line, exit 1, nothing half-written."""
+    import errno
+
+    import fgnav.atomic
+
+    def no_space(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(fgnav.atomic.os, "fsync", no_space)
+    out = tmp_path / "o"
+    rc = main(["run", "--dataset", str(small[0]), "--pipelines", "tc:none", "--out", str(out),
+               "-q", "--no-figures"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "No space left on device" in err and "Traceback" not in err
+    assert not [p for p in out.iterdir() if p.name != ".fgnav.lock"], list(out.iterdir())
