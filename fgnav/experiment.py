@@ -24,7 +24,7 @@ from fgnav.ekf import run_cooperative
 from fgnav.errors import ConfigError
 from fgnav.health import dataset_warnings, solution_health
 from fgnav.measurements import Dataset
-from fgnav.metrics import DEFAULT_WARMUP_S, nlos_scores, position_metrics
+from fgnav.metrics import DEFAULT_WARMUP_S, nlos_scores, position_metrics, relative_metrics
 from fgnav.nlos.processors import Rwgh
 from fgnav.outputs import RunFolder, check_writable_dir
 from fgnav.pipelines import PipelineResult, RunContext, get
@@ -134,7 +134,19 @@ def _solution_stats(sol: Solution) -> dict:
             "pos_sd_3d_m_max": float(np.max(sd[ok])) if ok.any() else None}
 
 
-def _row(ds: Dataset, r: PipelineResult, warmup_s: float) -> dict:
+def _wingmen_of(r: PipelineResult, shared: list[Solution] | None) -> list[Solution] | None:
+    """The wingman solutions a row stands for: its own (swarm graphs, EKF rows), else the
+    shared EKF solutions the pipeline used (host-centric graphs); None for ``tc``."""
+    own = [s for s in (r.uavs or []) if s.uav > 0]
+    if own:
+        return own
+    if r.estimator == "tc" or shared is None:
+        return None
+    return shared
+
+
+def _row(ds: Dataset, r: PipelineResult, warmup_s: float,
+         shared: list[Solution] | None = None) -> dict:
     score = (lambda s: position_metrics(s, ds, warmup_s).as_dict()) if ds.truth is not None \
         else _solution_stats
     row = {"name": r.name, "estimator": r.estimator, "nlos": r.nlos, "mode": r.mode,
@@ -151,6 +163,9 @@ def _row(ds: Dataset, r: PipelineResult, warmup_s: float) -> dict:
     if r.host.info.get("failures"):
         row["failures"] = r.host.info["failures"]
     row["health"] = solution_health(ds, r.host, r.uavs)
+    wingmen = _wingmen_of(r, shared)
+    if ds.truth is not None and wingmen:
+        row.update(relative_metrics(r.host, wingmen, ds, warmup_s))
     return row
 
 
@@ -160,7 +175,8 @@ def build_report(ds: Dataset, results: list[PipelineResult], ctx: RunContext, *,
     """The ``report.json`` document (schema: ``docs/pipelines.md``)."""
     s = ds.scenario
     truth = ds.truth is not None
-    rows = [_row(ds, r, warmup_s) for r in results]
+    shared = ctx.wingmen if ctx.wingmen_ready else None
+    rows = [_row(ds, r, warmup_s, shared) for r in results]
     warnings = dataset_warnings(ds)
     warnings += [f"{r['name']} ({r['mode']}): {w}" for r in rows for w in r["health"]["warnings"]]
     warnings += [f"{f['name']}: failed: {f['error']}" for f in failures or []]

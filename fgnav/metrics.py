@@ -21,6 +21,7 @@ __all__ = [
     "PositionMetrics",
     "position_metrics",
     "nlos_scores",
+    "relative_metrics",
     "DetectionScores",
     "detection_scores",
     "evaluation_times",
@@ -211,3 +212,31 @@ def nlos_scores(ds: Dataset, record) -> dict:
     if record.rejected is not None:
         out["rwgh_epochs_rejected"] = int(record.rejected.sum())
     return out
+
+
+def relative_metrics(host: Solution, wingmen: list[Solution], ds: Dataset,
+                     warmup_s: float = DEFAULT_WARMUP_S) -> dict:
+    """Error of the host-to-wingman baseline vectors (needs truth).
+
+    For each wingman ``i`` the estimated baseline ``r_i - r_0`` (ECEF) is compared with the
+    true one at the metric epochs (:func:`evaluation_times`); errors common to host and wingman
+    (a shared GNSS error, for instance) cancel in it. Formation keeping asks for this number,
+    geo-referencing for the absolute ones.
+
+    Returns
+    -------
+    dict
+        ``{"relative_rmse_m": {"1": m, ...}, "relative_rmse_mean_m": m}`` (3D RMSE per wingman
+        and their mean) over the wingmen in ``wingmen``.
+    """
+    truth = ds.require_truth("the relative-navigation metric")
+    t_eval = evaluation_times(ds, warmup_s)
+    k = np.rint((t_eval - ds.t_imu_s[0]) / ds.dt_imu).astype(np.int64)
+    r0 = host.ecef[host.at(t_eval)]
+    per = {}
+    for w in wingmen:
+        est = w.ecef[w.at(t_eval)] - r0
+        true = truth.ecef_m[w.uav, k] - truth.ecef_m[host.uav, k]
+        per[str(w.uav)] = float(np.sqrt(np.mean(np.sum((est - true) ** 2, axis=-1))))
+    return {"relative_rmse_m": per,
+            "relative_rmse_mean_m": float(np.mean(list(per.values()))) if per else None}

@@ -169,6 +169,17 @@ def render_markdown(report: dict, dataset_summary: str) -> str:
     for t in thesis_style_tables(report):
         lines += [t, ""]
     lines += ["## All pipelines", "", format_pipeline_table(report["pipelines"]), ""]
+    rel = [p for p in report["pipelines"] if p.get("relative_rmse_mean_m") is not None]
+    if rel:
+        lines += ["## Relative navigation (host-to-wingman baselines)", "",
+                  "3D RMSE (m) of the baseline vectors r_i - r_host against the true ones, same"
+                  " epochs; errors common to host and wingman cancel in them.", "",
+                  "| pipeline | mode | mean over wingmen | worst wingman |", "|---|---|---|---|"]
+        for p in rel:
+            worst = max(p["relative_rmse_m"].items(), key=lambda kv: kv[1])
+            lines.append(f"| {p['name']} | {p['mode']} | {_f(p['relative_rmse_mean_m'])} |"
+                         f" {_f(worst[1])} (w{worst[0]}) |")
+        lines.append("")
     uav_table = format_uav_table(report["pipelines"])
     if uav_table:
         lines += ["## Every UAV (joint swarm graphs)", "",
