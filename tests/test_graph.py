@@ -370,7 +370,7 @@ def test_host_graph_agrees_with_ekf_one_wingman_los():
     cfg = EkfConfig()
     wingmen = run_wingmen(ds, cfg)
     ekf = run_cooperative(ds, wingmen, cfg)
-    g = get("isam2:none").run(RunContext(ds, ekf_cfg=cfg))[0].host
+    g = get("isam2:none").run(RunContext(ds, ds.scenario.estimators))[0].host
     t = ds.t_gnss_s[ds.t_gnss_s >= 60]
     d = np.linalg.norm(g.ecef[g.at(t)] - ekf.ecef[ekf.at(t)], axis=-1)
     e_ekf = position_metrics(ekf, ds).rmse_3d_m

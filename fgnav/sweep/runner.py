@@ -137,18 +137,18 @@ def execute_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
         ``scheduler`` cannot be reached.
     """
     out_dir = Path(out_dir)
+    tasks = expand_tasks(spec)  # a grid that cannot expand is refused before the folder exists
     # One sweep per folder at a time; the records of earlier runs are what it resumes from.
     with RunFolder(out_dir, "--out", owned=()):
-        return _execute_locked(spec, out_dir, workers=workers, scheduler=scheduler,
+        return _execute_locked(spec, tasks, out_dir, workers=workers, scheduler=scheduler,
                                retry_failed=retry_failed, figures=figures, progress=progress,
                                say=say, warn=warn)
 
 
-def _execute_locked(spec, out_dir, *, workers, scheduler, retry_failed, figures, progress, say,
-                    warn) -> SweepOutcome:
+def _execute_locked(spec, tasks, out_dir, *, workers, scheduler, retry_failed, figures,
+                    progress, say, warn) -> SweepOutcome:
     say = say or (lambda _msg: None)
     warn = warn or _stderr
-    tasks = expand_tasks(spec)
     _write_manifest(out_dir, spec, tasks)
     done = load_records(out_dir)
     todo = [t for t in tasks if t.task_id not in done
