@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from fgnav.metrics import position_metrics
 from fgnav.pipelines import RunContext, get
 from fgnav.scenario import load_scenario
 from fgnav.sim import simulate
@@ -32,9 +33,10 @@ def main() -> None:
     t0 = time.perf_counter()
     ds = simulate(s)
     print(f"simulate {s.name} {s.duration_s:.0f} s: {time.perf_counter() - t0:.1f} s")
-    ctx = RunContext(ds)
+    ctx = RunContext(ds, s.estimators)
     # Warm the EKF kernels on a tiny run so that JIT time is not counted.
-    get("ekf:none").run(RunContext(simulate(load_scenario(args.scenario, duration_s=5.0))))
+    get("ekf:none").run(RunContext(simulate(load_scenario(args.scenario, duration_s=5.0)),
+                                   s.estimators))
     t0 = time.perf_counter()
     _ = ctx.wingmen  # the wingmen filters, timed once
     t_wing = time.perf_counter() - t0
@@ -50,14 +52,14 @@ def main() -> None:
         wall = r.runtime_s
         swarm = name.startswith("swarm-")
         ref = t_ekf if swarm else t_ekf_host
-        m = ctx.metrics(r.host)["rmse_3d_m"]
+        m = position_metrics(r.host, ds).rmse_3d_m
         print(f"{name:24s} update mean {g['update_ms_mean']:7.2f} ms  p95 {g['update_ms_p95']:7.2f}"
               f" ms  wall {wall:7.1f} s  real-time x{s.duration_s / wall:6.1f}"
               f"  time / EKF {'(wingmen+host)' if swarm else '(host)'} {wall / ref:6.2f}"
               f"  host 3D RMSE {m:.3f} m  failures {len(r.extras['failures'])}")
         if swarm:
-            wm = [ctx.metrics(u)["rmse_3d_m"] for u in r.uavs[1:]]
-            alone = [ctx.metrics(u)["rmse_3d_m"] for u in ctx.wingmen]
+            wm = [position_metrics(u, ds).rmse_3d_m for u in r.uavs[1:]]
+            alone = [position_metrics(u, ds).rmse_3d_m for u in ctx.wingmen]
             print(f"{'':24s} wingmen 3D RMSE mean {np.mean(wm):.3f} m (own EKFs"
                   f" {np.mean(alone):.3f} m)")
 
