@@ -16,25 +16,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from fgnav import geodesy  # noqa: E402
-from fgnav.atomic import atomic_write  # noqa: E402
-from fgnav.metrics import evaluation_times  # noqa: E402
+from fgnav import geodesy
+from fgnav.figures import plt
+from fgnav.figures import save_png as _save
+from fgnav.metrics import evaluation_times
 
 __all__ = ["write_figures"]
-
-
-def _save(fig, path: Path) -> Path:
-    """Render ``fig`` to ``path`` atomically, like the reports."""
-    atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110, bbox_inches="tight"),
-                 binary=True)
-    plt.close(fig)
-    return path
 
 
 def _host_errors(ds, sol, t_eval):

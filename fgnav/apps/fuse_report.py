@@ -4,13 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from fgnav.atomic import atomic_write  # noqa: E402
+from fgnav.figures import plt, save_png
 
 __all__ = ["markdown", "write_figures"]
 
@@ -66,10 +62,7 @@ def markdown(report: dict) -> str:
 
 
 def _save(fig, path: Path) -> str:
-    atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110, bbox_inches="tight"),
-                 binary=True)
-    plt.close(fig)
-    return path.name
+    return save_png(fig, path).name
 
 
 def write_figures(out: Path, rows, fixes, out_idx, used, in_gap) -> list[str]:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from fgnav.atomic import atomic_write
+from fgnav.figures import save_png
 from fgnav.sweep.aggregate import csv_cell
 from fgnav.sweep.grid import SweepSpec
 
@@ -40,8 +40,7 @@ def _is_number(v) -> bool:
 
 
 def _save_figure(fig: Figure, path: Path) -> Path:
-    return atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=110,
-                                                     bbox_inches="tight"), binary=True)
+    return save_png(fig, path)
 
 
 def _series(rows, name, mode, key, values, combo, col):

@@ -42,3 +42,22 @@ def test_a_cycle_breaks_the_contracts(tmp_path):
                               + ":" + str(Path(sys.executable).parent)})
     assert res.returncode != 0, res.stdout
     assert "fgnav.ekf" in res.stdout and "fgnav.cli" in res.stdout
+
+
+def test_every_module_has_a_layer():
+    """A new top-level module must be placed in the layer contract (and so in the one-way
+    order); otherwise import-linter would not look at it."""
+    import pkgutil
+    import tomllib
+
+    import fgnav
+
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    layers = next(c for c in cfg["contracts"] if c["type"] == "layers")["layers"]
+    placed = {m.strip().strip("()").removeprefix("fgnav.") for layer in layers
+              for m in layer.split("|")}
+    modules = {m.name for m in pkgutil.iter_modules(fgnav.__path__)}
+    assert modules <= placed, sorted(modules - placed)
+    forbidden = next(c for c in cfg["contracts"] if c.get("forbidden_modules") == ["gtsam"])
+    sources = {m.removeprefix("fgnav.") for m in forbidden["source_modules"]}
+    assert sources == modules - {"graph"}, sorted((modules - {"graph"}) ^ sources)
