@@ -12,6 +12,7 @@ import dataclasses
 import datetime as _dt
 import sys
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -104,8 +105,8 @@ def run_pipelines(ctx: RunContext, names: list[str], *, progress: bool = False
     results : list of PipelineResult
         One per pipeline and mode that finished.
     failures : list of dict
-        ``{"name", "status": "failed", "error"}`` for each pipeline that raised; the others
-        still ran.
+        ``{"name", "status": "failed", "error", "type", "message", "traceback"}`` for each
+        pipeline that raised (``error``: one line); the others still ran.
     """
     results: list[PipelineResult] = []
     failures: list[dict] = []
@@ -118,7 +119,9 @@ def run_pipelines(ctx: RunContext, names: list[str], *, progress: bool = False
                 results.extend(get(name).run(ctx))
             except Exception as exc:  # one pipeline's failure keeps every other result
                 failures.append({"name": name, "status": "failed",
-                                 "error": f"{type(exc).__name__}: {exc}"})
+                                 "error": f"{type(exc).__name__}: {exc}",
+                                 "type": type(exc).__name__, "message": str(exc),
+                                 "traceback": "".join(traceback.format_exception(exc))})
             bar.update()
     finally:
         bar.close()

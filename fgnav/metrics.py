@@ -25,6 +25,7 @@ __all__ = [
     "DetectionScores",
     "detection_scores",
     "evaluation_times",
+    "position_errors",
 ]
 
 DEFAULT_WARMUP_S = 60.0
@@ -71,8 +72,8 @@ class PositionMetrics:
 def position_errors(sol: Solution, ds: Dataset, t_eval) -> tuple[np.ndarray, np.ndarray]:
     """Position error (estimate - truth) in ECEF (N, 3) and the solution's covariance (N, 3, 3)."""
     rows = sol.at(t_eval)
-    k = np.rint(np.asarray(t_eval) / ds.dt_imu).astype(np.int64)
-    err = sol.ecef[rows] - ds.truth.ecef_m[sol.uav, k]
+    k = np.rint((np.asarray(t_eval) - ds.t_imu_s[0]) / ds.dt_imu).astype(np.int64)
+    err = sol.ecef[rows] - ds.require_truth("scoring").ecef_m[sol.uav, k]
     return err, sol.cov_ecef[rows]
 
 

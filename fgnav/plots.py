@@ -21,15 +21,13 @@ import numpy as np
 from fgnav import geodesy
 from fgnav.figures import plt
 from fgnav.figures import save_png as _save
-from fgnav.metrics import evaluation_times
+from fgnav.metrics import evaluation_times, position_errors
 
 __all__ = ["write_figures"]
 
 
 def _host_errors(ds, sol, t_eval):
-    rows = sol.at(t_eval)
-    k = np.rint(t_eval / ds.dt_imu).astype(np.int64)
-    return sol.ecef[rows] - ds.truth.ecef_m[0, k]
+    return position_errors(sol, ds, t_eval)[0]
 
 
 def fig_errors(ds, results, warmup_s, out: Path):
@@ -37,7 +35,8 @@ def fig_errors(ds, results, warmup_s, out: Path):
     by = {r.name: r for r in results if r.mode == "causal"}
     if "ekf:none" not in by:
         return None
-    after = [n for n in ("ekf:detect", "ekf:irwgh", "isam2:irwgh", "isam2:acauchy") if n in by]
+    # after: the run's NLOS-processing causal rows that do not read truth, in run order
+    after = [n for n, r in by.items() if r.nlos != "none" and not r.reads_truth][:4]
     fig, axes = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
     curves = [("ekf:none", "tab:red")] + list(zip(after, ("tab:blue", "tab:green",
                                                           "tab:purple", "tab:orange"),

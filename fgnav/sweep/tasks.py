@@ -20,9 +20,9 @@ from pathlib import Path
 from distributed import get_worker
 
 from fgnav import __version__
-from fgnav.experiment import build_report
+from fgnav.experiment import build_report, run_pipelines
 from fgnav.jsonio import jsonable, write_json
-from fgnav.pipelines import RunContext, get
+from fgnav.pipelines import RunContext
 from fgnav.scenario import scenario_from_dict
 from fgnav.sim import simulate
 from fgnav.sweep.grid import Task
@@ -105,12 +105,10 @@ def run_task(params: dict) -> dict:
     else:
         t0 = time.perf_counter()
         ctx = RunContext(ds, scenario.estimators)
-        results = []
-        for name in params["pipelines"]:
-            try:
-                results.extend(get(name).run(ctx))
-            except Exception as exc:  # one pipeline's failure keeps the others' rows
-                rec["errors"].append(_error_entry(exc, "pipeline", name))
+        results, failures = run_pipelines(ctx, list(params["pipelines"]))
+        for f in failures:  # one pipeline's failure keeps the others' rows
+            rec["errors"].append({"stage": "pipeline", "pipeline": f["name"], "type": f["type"],
+                                  "message": f["message"], "traceback": f["traceback"]})
         try:
             rows = build_report(ds, results, ctx, warmup_s=params["warmup_s"])["pipelines"]
             rec["results"] = jsonable(rows)
