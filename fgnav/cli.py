@@ -28,13 +28,17 @@ from fgnav.experiment import (
     shape_of_scenario,
 )
 from fgnav.measurements import load_dataset, npz_path, save_dataset
-from fgnav.outputs import check_output_file, check_writable_dir
+from fgnav.outputs import RunFolder, check_output_file, check_writable_dir
 from fgnav.pipelines import catalogue, resolve_names
 from fgnav.pipelines.checks import check_fit
 from fgnav.scenario import load_scenario, parse_override
 from fgnav.sim import check_memory, simulate
 
 EXIT_CONFIG = 2
+
+REAL_DATA_OUTPUTS = ("report.json", "report.md", "*.png", "positions_*.csv")
+"""Files ``fgnav gnss`` and ``fgnav fuse`` write into their folder (a previous run's are
+removed first)."""
 
 
 def _scenario_args(p: argparse.ArgumentParser, *, optional: bool) -> None:
@@ -159,8 +163,9 @@ def cmd_bench(args) -> int:
 def cmd_gnss(args) -> int:
     from fgnav.apps.gnss import run_gnss  # imported on use: its RINEX reader takes seconds
 
-    report = run_gnss(args.obs, args.nav, marker=args.marker, systems=args.systems,
-                      overrides=args.overrides, out_dir=args.out, figures=args.figures)
+    with RunFolder(args.out, "--out", REAL_DATA_OUTPUTS + ("satellites.csv",)):
+        report = run_gnss(args.obs, args.nav, marker=args.marker, systems=args.systems,
+                          overrides=args.overrides, out_dir=args.out, figures=args.figures)
     for r in report["solutions"]:
         h, v = r["rmse_h_m"], r["rmse_v_m"]
         err = "" if h is None else f"  RMS h {h:.2f} m, v {v:.2f} m"
@@ -186,11 +191,12 @@ def cmd_fuse(args) -> int:
         return 0
     gap = None if args.gap is None else _floats(args.gap, 2, "--gap")
     origin = None if args.origin is None else _floats(args.origin, 3, "--origin")
-    report = run_fuse(args.imu_file, args.fixes_file, every=args.every, offset=args.offset,
-                      pipelines=args.pipelines, out=args.out, gap=gap,
-                      imu_metadata=args.imu_metadata, fix_sd_m=args.fix_sd_m,
-                      origin_lla_deg=origin, figures=args.figures,
-                      progress=_stderr_progress(not args.quiet))
+    with RunFolder(args.out, "--out", REAL_DATA_OUTPUTS):
+        report = run_fuse(args.imu_file, args.fixes_file, every=args.every, offset=args.offset,
+                          pipelines=args.pipelines, out=args.out, gap=gap,
+                          imu_metadata=args.imu_metadata, fix_sd_m=args.fix_sd_m,
+                          origin_lla_deg=origin, figures=args.figures,
+                          progress=_stderr_progress(not args.quiet))
     for p in report["pipelines"]:
         s = p["held_out"]
         if not s["n"]:

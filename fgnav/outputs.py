@@ -81,8 +81,10 @@ class RunFolder:
         self.option = option
         self.owned = tuple(owned)
         self._fd: int | None = None
+        self._created = False
 
     def __enter__(self) -> RunFolder:
+        self._created = not self.path.exists()
         check_writable_dir(self.path, self.option)
         lock = self.path / LOCK_NAME
         fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
@@ -104,10 +106,16 @@ class RunFolder:
                     stale.unlink()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, *exc) -> None:
         if self._fd is not None:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
             # The lock file stays: unlinking it would let a run that opened it just before
-            # lock an orphaned inode while a third run locks a new file.
+            # lock an orphaned inode while a third run locks a new file. Only a folder this
+            # run created and left empty (it failed before writing anything) is removed.
+            if exc_type is not None and self._created:
+                entries = [p.name for p in self.path.iterdir()]
+                if entries == [LOCK_NAME]:
+                    (self.path / LOCK_NAME).unlink(missing_ok=True)
+                    self.path.rmdir()
