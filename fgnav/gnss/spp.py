@@ -169,19 +169,24 @@ def _wls(r0, clocks0, md: Model, use, sys_cols, n_iter=10):
 
 def solve_epoch(m: EpochMeasurements, nav: Ephemerides, cfg: GnssConfig, r_init=None,
                 systems: str = "GE") -> SppEpoch:
-    """Weighted least squares position and per-system clocks of one epoch, with FDE."""
+    """Weighted least squares position and per-system clocks of one epoch, with FDE.
+
+    Only observations of the constellations in ``systems`` are used (the others stay in
+    ``meas`` with ``used`` False and a NaN residual), each system with its own clock."""
     r = np.zeros(3) if r_init is None else np.asarray(r_init, float).copy()
     K = m.pr_m.size
+    in_sys = np.isin(m.sys, list(systems))
     present = [s for s in systems if np.any(m.sys == s)]
     res = SppEpoch(m.t_rx_s, False, meas=m)
-    if K < 3 + max(len(present), 1):
-        res.reason = f"{K} satellites with ephemeris (need {3 + max(len(present), 1)})"
+    if in_sys.sum() < 3 + max(len(present), 1):
+        res.reason = (f"{in_sys.sum()} satellites with ephemeris"
+                      f" (need {3 + max(len(present), 1)})")
         return res
     mask = cfg.elevation_mask_deg * DEG
     excluded = np.zeros(K, bool)
     for _outer in range(3):  # position from the centre, then mask/corrections at the estimate
         md = model_epoch(m, r, nav, cfg)
-        use = (md.el >= mask) & ~excluded
+        use = (md.el >= mask) & ~excluded & in_sys
         present = [s for s in systems if np.any(m.sys[use] == s)]
         cols = np.array([present.index(s) if s in present else 0 for s in m.sys])
         n_unk = 3 + len(present)
@@ -194,7 +199,7 @@ def solve_epoch(m: EpochMeasurements, nav: Ephemerides, cfg: GnssConfig, r_init=
             break
         r = r_new
     md = model_epoch(m, r, nav, cfg)
-    use = (md.el >= mask) & ~excluded
+    use = (md.el >= mask) & ~excluded & in_sys
     r, clk, H, w, v = _wls(r, clk, md, use, cols)
     while cfg.fde:
         n, p = use.sum(), H.shape[1]
@@ -209,7 +214,7 @@ def solve_epoch(m: EpochMeasurements, nav: Ephemerides, cfg: GnssConfig, r_init=
         std = np.abs(v) / np.sqrt(np.maximum(q, 1e-12))
         bad = np.flatnonzero(use)[int(np.argmax(std))]
         excluded[bad] = True
-        use = (md.el >= mask) & ~excluded
+        use = (md.el >= mask) & ~excluded & in_sys
         present_now = [s for s in present if np.any(m.sys[use] == s)]
         if present_now != present:
             present = present_now

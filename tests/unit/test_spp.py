@@ -58,3 +58,23 @@ def test_too_few_satellites_is_a_result_not_an_exception(files):
                                            for k in m.states.__slots__}))
     e = solve_epoch(few, nav, GnssConfig(), None, "G")
     assert not e.ok and "3 satellites" in e.reason
+
+
+def _subset(m, keep):
+    return replace(m, sats=m.sats[keep], sys=m.sys[keep], pr_m=m.pr_m[keep],
+                   doppler_hz=m.doppler_hz[keep],
+                   states=type(m.states)(**{k: getattr(m.states, k)[keep]
+                                            for k in m.states.__slots__}))
+
+
+def test_systems_argument_keeps_only_those_observations(files):
+    """GPS+Galileo measurements solved with systems="G" give the GPS-only solution: the
+    Galileo observations are not used (not folded into the GPS clock)."""
+    obs, nav = files
+    m = prepare_epoch(obs, nav, 20)
+    gps_only = solve_epoch(_subset(m, m.sys == "G"), nav, GnssConfig(), None, "G")
+    e = solve_epoch(m, nav, GnssConfig(), None, "G")
+    assert e.ok and set(e.clock_m) == {"G"}
+    assert not e.used[m.sys == "E"].any()
+    assert np.all(np.isnan(e.residual_m[m.sys == "E"]))
+    np.testing.assert_allclose(e.r_e_m, gps_only.r_e_m, atol=1e-6)  # 1 um: same equations
