@@ -3,8 +3,11 @@ Septentrio RINEX 3.04 pair (tests/data/rinex/README.md)."""
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import replace
 from pathlib import Path
 
+import georinex
 import numpy as np
 import pytest
 
@@ -13,7 +16,7 @@ from fgnav.constants import C_M_PER_S
 from fgnav.gnss import corrections as corr
 from fgnav.gnss import ephemeris as ephm
 from fgnav.gnss.config import GnssConfig, GnssConfigError, parse_overrides
-from fgnav.gnss.rinex import read_nav, read_obs
+from fgnav.gnss.rinex import read_nav, read_obs, to_gps_seconds
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "rinex"
 OBS, NAV = DATA / "SEPT078M1.21O", DATA / "SEPT078M.21P"
@@ -160,3 +163,39 @@ def test_config_validation_names_the_key():
         parse_overrides(["gnss.kernel=l1"])
     with pytest.raises(GnssConfigError, match="gnss.sigma_m"):
         GnssConfig(sigma_m=float("nan"))
+
+
+def test_galileo_e1_group_delay_agrees_with_the_dual_frequency_observations(nav):
+    """The group delay applied to Galileo E1 pseudoranges (sign, BGD(E1,E5b) of the I/NAV
+    record) checked against the file's own E1/E5b code observations, which the broadcast model
+    does not see: with d = (P_E5b - P_E1) / (gamma - 1), gamma = (f_E1 / f_E5b)^2, and
+    c (dt_E1 - dt_IF) the code's E1 correction minus the iono-free clock, each satellite's
+    d + c (dt_E1 - dt_IF) is its E1 ionospheric delay plus one receiver bias, so over the nine
+    satellites it must follow b + V F(el) (F the Klobuchar obliquity factor). Measured fit RMS:
+    0.26 m as applied, 1.9 m with the opposite sign, 0.95 m without the group delay."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = georinex.load(OBS, use={"E"}, meas=["C1C", "C7Q"])
+    sats = [str(s) for s in ds.sv.values]
+    t = to_gps_seconds(ds.time.values)
+    p1, p7 = ds["C1C"].values, ds["C7Q"].values
+    gamma = (1575.42 / 1207.14) ** 2
+    idx = np.array([ephm.select(nav, s, t[0]) for s in sats])
+    assert set(nav.kind[idx]) == {"INAV"}
+    st = ephm.sat_states(nav, idx, np.full(len(sats), t[0]), p1[0])
+    st_if = ephm.sat_states(replace(nav, tgd_s=np.zeros_like(nav.tgd_s)), idx,
+                            np.full(len(sats), t[0]), p1[0])
+    applied_m = C_M_PER_S * (st.clock_s - st_if.clock_s)
+    _, el = corr.az_el(st.r_e_m, MARKER)
+    d = np.nanmean(p7 - p1, axis=0) / (gamma - 1.0)
+    F = 1.0 + 16.0 * (0.53 - el / np.pi) ** 3
+    A = np.column_stack([np.ones_like(F), F])
+
+    def fit(y):
+        c = np.linalg.lstsq(A, y, rcond=None)[0]
+        return c, np.sqrt(np.mean((y - A @ c) ** 2))
+
+    (b, v), rms = fit(d + applied_m)
+    assert len(sats) == 9 and rms < 0.5, rms  # m: bias-free E1 delays follow the obliquity
+    assert 0.2 < v < 3.0, v  # m: a night-time vertical E1 delay (about 2-20 TECU)
+    assert fit(d - applied_m)[1] > 3 * rms and fit(d)[1] > 2 * rms
