@@ -99,6 +99,9 @@ def test_galileo_added_no_worse_horizontally(gps, gps_galileo):
     assert rc == 0
     for name, mode in (("spp", "causal"), ("graph-static", "smoothed")):
         assert _row(ge, name, mode)["rmse_h_m"] <= _row(g, name, mode)["rmse_h_m"]
+        # vertically GE is worse than G on this file (measured 1.49 vs 0.56 m: Klobuchar's
+        # night-time over-correction, docs/gnss.md "GPS+Galileo height"); bound, not target
+        assert _row(ge, name, mode)["rmse_v_m"] < 2.0  # m
     assert ge["galileo_isb_m"] is not None and abs(ge["galileo_isb_m"]) < 100.0
     sats = list(csv.DictReader((out / "satellites.csv").open()))
     assert {s["sat"][0] for s in sats} == {"G", "E"}
