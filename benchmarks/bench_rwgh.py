@@ -1,4 +1,4 @@
-"""Time and score classic vs improved RWGH (fgnav.nlos.trilateration) on random 9-wingman epochs.
+"""Time and score classic vs improved RWGH (fgnav.nlos.residual_weighting) on random epochs.
 
 Usage: ``python benchmarks/bench_rwgh.py [--epochs 200] [--seed 0]``. Targets at n = 9, one core:
 improved RWGH <= 300 us and classic <= 600 us per epoch (median). Measured on the 2-core machine
@@ -25,7 +25,8 @@ import time
 
 import numpy as np
 
-from fgnav.nlos.trilateration import gdop, improved_rwgh, rwgh, trilaterate
+from fgnav.nlos.residual_weighting import improved_rwgh, rwgh
+from fgnav.nlos.trilateration import gdop, trilaterate
 
 UWB_SD_M = 0.15
 TARGET_US = {"improved": 300.0, "classic": 600.0}  # per epoch, median, n = 9

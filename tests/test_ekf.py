@@ -16,6 +16,7 @@ from fgnav import ekf, geodesy
 from fgnav.constants import C_M_PER_S
 from fgnav.ekf import kernels as K
 from fgnav.ekf import model as M
+from fgnav.ekf import noise as ekf_noise
 from fgnav.measurements import SensorSpec
 from fgnav.rotations import exp_so3, log_so3, quat_wxyz_to_dcm
 from fgnav.scenario import load_scenario
@@ -279,7 +280,7 @@ def test_range_rows_match_finite_differences_through_error_state(quick_ds):
 def test_process_noise_and_initial_covariance_units():
     s = load_scenario("thesis_8sats")
     spec = SensorSpec.from_scenario(s)
-    q = M.process_noise(spec)
+    q = ekf_noise.process_noise(spec)
     assert q[M.ATT] == pytest.approx([s.imu.gyro_arw_rpsd**2] * 3)
     assert q[M.BA_MARKOV][0] == pytest.approx(
         2 * (0.01 * 9.80665) ** 2 / 1800.0
@@ -288,7 +289,7 @@ def test_process_noise_and_initial_covariance_units():
     assert q[M.CLK_BIAS] == pytest.approx(s.gnss.clock_h0 / 2 * C_M_PER_S**2)
     assert q[M.CLK_DRIFT] == pytest.approx(2 * math.pi**2 * s.gnss.clock_h_2 * C_M_PER_S**2)
     lla0 = np.array([0.5, 2.0, 300.0])
-    P0 = M.initial_covariance(spec, lla0)
+    P0 = ekf_noise.initial_covariance(spec, lla0)
     J = geodesy.jacobian_ecef_wrt_lla(lla0)
     R = geodesy.R_en_from_lla(lla0)
     cov_enu = R.T @ J @ P0[M.POS, M.POS] @ J.T @ R

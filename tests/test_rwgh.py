@@ -1,4 +1,4 @@
-"""Trilateration and residual weighting (fgnav.nlos.trilateration).
+"""Trilateration and residual weighting (fgnav.nlos.trilateration, fgnav.nlos.residual_weighting).
 
 Tiers: closed forms (GDOP, solve counts, chi-square gate constant), noise-free exactness, NLOS
 suppression statistics over seeded trials, invariance properties (hypothesis), degenerate input,
@@ -18,18 +18,18 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from fgnav.nlos.trilateration import (
+from fgnav.nlos.residual_weighting import (
+    DEFAULT_MAX_GDOP,
     RwghResult,
     classic_solve_count,
-    gdop,
     improved_rwgh,
     improved_solve_count,
     rwgh,
-    trilaterate,
 )
+from fgnav.nlos.trilateration import gdop, trilaterate
 
 # The module objects, for private helpers and constants.
-rwgh_module = importlib.import_module("fgnav.nlos.trilateration")
+tri_module = importlib.import_module("fgnav.nlos.trilateration")
 kernels = importlib.import_module("fgnav.nlos._rwgh_kernels")
 
 ATOL_EXACT_M = 1e-6  # 1 um: noise-free ranges must give the exact fix, far below UWB noise
@@ -692,9 +692,9 @@ def ref_rwgh(
     prior_sigma=None,
     *,
     min_subset=4,
-    max_gdop=rwgh_module.DEFAULT_MAX_GDOP,
+    max_gdop=DEFAULT_MAX_GDOP,
 ):
-    pb = rwgh_module._prepare(anchors, ranges, prior, prior_sigma, min_subset)
+    pb = tri_module._prepare(anchors, ranges, prior, prior_sigma, min_subset)
     m = pb.P.shape[0]
     full = _RefSolver(pb, max_gdop, pb.prior).full_fix()
     solver = _RefSolver(pb, max_gdop, pb.prior if pb.prior is not None else full[0][0])
@@ -717,9 +717,9 @@ def ref_improved_rwgh(
     exponent=10,
     *,
     min_subset=4,
-    max_gdop=rwgh_module.DEFAULT_MAX_GDOP,
+    max_gdop=DEFAULT_MAX_GDOP,
 ):
-    pb = rwgh_module._prepare(anchors, ranges, prior, prior_sigma, min_subset)
+    pb = tri_module._prepare(anchors, ranges, prior, prior_sigma, min_subset)
     m = pb.P.shape[0]
     solver = _RefSolver(pb, max_gdop, "lazy")
     records, rec_sets, n_solves, current = [], [], 0, None
@@ -751,10 +751,10 @@ def ref_improved_rwgh(
 
 
 def ref_trilaterate(anchors, ranges, x0=None, prior=None, prior_sigma=None):
-    pb = rwgh_module._prepare(anchors, ranges, prior, prior_sigma, 3, need_full_rank=False)
+    pb = tri_module._prepare(anchors, ranges, prior, prior_sigma, 3, need_full_rank=False)
     m = pb.P.shape[0]
     seed = np.asarray(x0, dtype=float) - pb.origin if x0 is not None else pb.prior
-    kind, message = rwgh_module._geometry_problem(pb.P)
+    kind, message = tri_module._geometry_problem(pb.P)
     if kind in ("coincident", "collinear") or (kind == "coplanar" and seed is None):
         raise ValueError(message)
     Ps, ds = pb.P[None], pb.d[None]

@@ -1,15 +1,14 @@
 """Thesis-baseline EKF: tightly coupled GNSS/INS per UAV and the cooperative host filter.
 
-See :mod:`fgnav.ekf.filter` (pipelines, configuration, the range-processor hook) and
-:mod:`fgnav.ekf.model` (the 20-state error model, its discretisation and the measurement models).
+See :mod:`fgnav.ekf.filter` (pipelines and configuration), :mod:`fgnav.ekf.epoch` (the filter
+trace and the range-processor hook), :mod:`fgnav.ekf.model` (the 20-state error model and its
+discretisation), :mod:`fgnav.ekf.rows` (the measurement models), :mod:`fgnav.ekf.noise`
+(process noise, initial covariance) and :mod:`fgnav.ekf.kernels` (the filter loop).
 """
 
+from fgnav.ekf.epoch import FilterTrace, RangeProcessor, UwbEpoch, raw_ranges
 from fgnav.ekf.filter import (
     EkfConfig,
-    FilterTrace,
-    RangeProcessor,
-    UwbEpoch,
-    raw_ranges,
     run_cooperative,
     run_tc,
     run_wingmen,
@@ -28,6 +27,8 @@ from fgnav.ekf.model import (
     POS,
     STATE_NAMES,
     VEL,
+)
+from fgnav.ekf.rows import (
     gnss_rows,
     pseudorange_model,
     pseudorange_rate_model,

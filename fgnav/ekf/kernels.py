@@ -33,6 +33,7 @@ import numpy as np
 
 from fgnav import ins
 from fgnav.ekf import model as _m
+from fgnav.ekf import rows as _r
 
 # Indices into the float parameter vector ``prm``.
 PRM_DT = 0  # IMU interval [s]
@@ -242,7 +243,7 @@ def gnss_update(lla, v_n, C_nb, bias, clk, P, Pxc, Pcc, r_sat, v_sat, pr, prr, p
     dlo = np.empty(3)
     J = np.empty((3, 3))
     R = np.empty((3, 3))
-    _m._gnss_geometry(lla, v_n, r_e, J, R, v_e, dla, dlo)
+    _r._gnss_geometry(lla, v_n, r_e, J, R, v_e, dla, dlo)
     dx = np.zeros(_m.N_STATES)
     h_pr = np.empty(_m.N_STATES)
     h_prr = np.empty(_m.N_STATES)
@@ -259,7 +260,7 @@ def gnss_update(lla, v_n, C_nb, bias, clk, P, Pxc, Pcc, r_sat, v_sat, pr, prr, p
             n_sat += 1
         if not (ok_pr or ok_prr):
             continue
-        z_pr, z_prr = _m._pr_prr_rows(r_e, J, R, v_e, dla, dlo, clk, r_sat[s], v_sat[s], h_pr,
+        z_pr, z_prr = _r._pr_prr_rows(r_e, J, R, v_e, dla, dlo, clk, r_sat[s], v_sat[s], h_pr,
                                       h_prr)
         if ok_pr and scalar_update(P, Pxc, Pcc, dx, h_pr, -1, no_c, z_pr - pr[s], var_pr, counts):
             counts[CNT_PR] += 1
@@ -316,7 +317,7 @@ def range_update(lla, v_n, C_nb, bias, clk, P, Pxc, Pcc, r_wing, cov_wing, range
         if not math.isfinite(ranges[i]):
             counts[CNT_UWB_SKIPPED] += 1
             continue
-        rho, e = _m._range_row(r_e, J, r_wing[i], h)
+        rho, e = _r._range_row(r_e, J, r_wing[i], h)
         if not (rho > 0.0):
             counts[CNT_UWB_SKIPPED] += 1
             continue

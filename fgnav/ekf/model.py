@@ -1,13 +1,13 @@
-"""Error-state model of the tightly coupled GNSS/INS EKF: state layout, F, Q, h and H.
+"""Error-state model of the tightly coupled GNSS/INS EKF: state layout, F, Phi and P steps.
 
-Everything the filter evaluates lives here as small ``numba`` kernels (scalar geodesy, the
-continuous-time error dynamics, the discretisation, the measurement rows), so the filter loop in
-:mod:`fgnav.ekf.filter` and the tests call the very same code. Thin NumPy wrappers at the bottom
-(:func:`pseudorange_model`, :func:`range_model`, :func:`gnss_rows`, ...) are the public,
-allocation-friendly face of the kernels.
+Everything the filter evaluates per sample is a small ``numba`` kernel (scalar geodesy, the
+continuous-time error dynamics, the discretisation); the filter loop in :mod:`fgnav.ekf.kernels`
+and the tests call the same code. The measurement rows are in :mod:`fgnav.ekf.rows`, the process
+noise and initial covariance in :mod:`fgnav.ekf.noise`. Equations, their sources and the reasons
+behind them: ``docs/design.md`` (section "EKF").
 
 Error state (20 states, docs/design.md D2)
-------------------------------------------------------------------------
+------------------------------------------
 Every error state is *estimate minus truth*; the closed-loop feedback subtracts it.
 
 =========================  ======  =============================  ==========
@@ -23,41 +23,9 @@ slice                      index   meaning                        unit
 :data:`CLK_DRIFT`          19      receiver clock drift error     m/s (c * ddt/dt)
 =========================  ======  =============================  ==========
 
-The attitude error follows the package convention ``C_nb_est = (I - [phi x]) C_nb_true``
-(first order of ``exp(-[phi x])``). The bias states are errors of the filter's bias *estimates*
-(``b_est - b_true``); the IMU samples are corrected by the estimates before mechanization, so the
-residual gyro error is ``eps = -(dbg_const + dbg_markov) + n_g`` and the residual accelerometer
-error ``nabla = -dba_markov + n_a``. The clock is kept in metres and m/s (``c * dt``) inside the
-filter: the pseudorange Jacobian is then 1 instead of c ~ 3e8, which keeps P well conditioned.
-
-Continuous-time error dynamics (the ENU form of Yan Gongmin's PSINS toolbox, ``etm.m``; Groves
-2013, ch. 14, local-navigation-frame system model, rewritten from NED to ENU; signs for the
-psi-angle convention above)::
-
-    phi'  = phi x w_in + dw_in - C_nb eps
-    dv'   = f_n x phi + v x (2 dw_ie + dw_en) - (2 w_ie + w_en) x dv + C_nb nabla + dg_n
-    dlat' = dv_N / (R_M + h) - v_N (dh + R_M' dlat) / (R_M + h)^2
-    dlon' = dv_E sec / (R_N + h) + v_E sec tan dlat / (R_N + h)
-            - v_E sec (dh + R_N' dlat) / (R_N + h)^2
-    dh'   = dv_U
-    dbg_const' = 0,  dbg_markov' = -dbg_markov / tau_g + w,  dba_markov' = -dba_markov / tau_a + w
-    dclk_b' = dclk_d + w_f,  dclk_d' = w_g
-
-with ``dw_ie = (0, -W sin L, W cos L) dlat`` and ``dw_en`` the full derivative of
-``w_en = (-v_N/(R_M+h), v_E/(R_N+h), v_E tan L/(R_N+h))`` w.r.t. velocity, latitude (including
-``R_M' = dR_M/dlat``, ``R_N' = dR_N/dlat``) and height;
-``dg_n = (0, 0, -(dg/dlat dlat + dg/dh dh))`` from the Somigliana gravity of
-:mod:`fgnav.geodesy`. F is checked against finite differences of the nonlinear mechanization
-in ``tests/test_ekf.py``.
-
-Discretisation (:func:`transition`, :func:`propagate_cov`)
-----------------------------------------------------------
-``Phi = I + F dt + F^2 dt^2 / 2`` (second-order series of ``expm(F dt)``) and the trapezoidal
-van Loan approximation ``Q_d = (Phi Q_c Phi^T + Q_c) dt / 2`` for the INS and IMU-bias states,
-applied as ``P <- Phi (P + Q_c dt/2) Phi^T + Q_c dt/2`` (same result, no extra product). The
-clock pair is decoupled from the rest in F and Q_c, and its exact discretisation
-``[[S_f dt + S_g dt^3/3, S_g dt^2/2], [S_g dt^2/2, S_g dt]]`` (Brown & Hwang 2012, sec. 9.3) is
-used, the same as the simulator's; the trapezoid would overstate the dt^3 term by 3/2.
+Attitude error: ``C_nb_est = (I - [phi x]) C_nb_true``. Bias states are errors of the filter's
+bias *estimates* (``b_est - b_true``); the IMU samples are corrected by the estimates before
+mechanization. The clock is in metres and m/s (``c * dt``).
 """
 
 from __future__ import annotations
@@ -68,7 +36,6 @@ import numba
 import numpy as np
 
 from fgnav.constants import (
-    C_M_PER_S,
     GAMMA_EQUATOR_M_PER_S2,
     OMEGA_IE_RAD_PER_S,
     SOMIGLIANA_K,
@@ -77,7 +44,6 @@ from fgnav.constants import (
     WGS84_F,
     WGS84_M,
 )
-from fgnav.measurements import SensorSpec
 
 __all__ = [
     "N_STATES",
@@ -91,18 +57,10 @@ __all__ = [
     "CLK_BIAS",
     "CLK_DRIFT",
     "STATE_NAMES",
-    "process_noise",
-    "initial_covariance",
     "error_dynamics",
     "transition",
     "propagate_cov",
     "propagate_cross",
-    "pseudorange_model",
-    "pseudorange_rate_model",
-    "range_model",
-    "gnss_rows",
-    "range_rows",
-    "pos_cov_ecef",
 ]
 
 # ---- state layout ----------------------------------------------------------------------------
@@ -230,7 +188,25 @@ def _pos_cov_ecef(lla, P, r_e, cov_e):
 # ---- process model ---------------------------------------------------------------------------
 @numba.njit(cache=True)
 def error_dynamics(lla, v_n, C_nb, f_n, inv_tau_g, inv_tau_a, F):
-    """Continuous-time error-state matrix F (module docstring) into ``F`` (20, 20).
+    """Continuous-time error-state matrix F, ``dx' = F dx + G w``, into ``F`` (20, 20).
+
+    ENU psi-angle form of the PSINS toolbox (``etm.m``; Groves 2013, ch. 14, rewritten from NED
+    to ENU), with ``eps = -(dbg_const + dbg_markov)`` and ``nabla = -dba_markov`` the residual
+    gyro and accelerometer errors::
+
+        phi'  = phi x w_in + dw_in - C_nb eps
+        dv'   = f_n x phi + v x (2 dw_ie + dw_en) - (2 w_ie + w_en) x dv + C_nb nabla + dg_n
+        dlat' = dv_N / (R_M + h) - v_N (dh + R_M' dlat) / (R_M + h)^2
+        dlon' = dv_E sec / (R_N + h) + v_E sec tan dlat / (R_N + h)
+                - v_E sec (dh + R_N' dlat) / (R_N + h)^2
+        dh'   = dv_U
+        dbg_const' = 0,  dbg_markov' = -dbg_markov / tau_g,  dba_markov' = -dba_markov / tau_a
+        dclk_b' = dclk_d,  dclk_d' = 0
+
+    with ``dw_ie``, ``dw_en`` the derivatives of earth and transport rate w.r.t. velocity,
+    latitude (including ``R_M' = dR_M/dlat``, ``R_N' = dR_N/dlat``) and height, and
+    ``dg_n = (0, 0, -(dg/dlat dlat + dg/dh dh))`` from the Somigliana gravity of
+    :mod:`fgnav.geodesy`.
 
     Parameters
     ----------
@@ -364,7 +340,12 @@ def transition(F, dt, Phi):
 
 @numba.njit(cache=True)
 def propagate_cov(P, Phi, q_c, dt):
-    """One covariance step ``P <- Phi P Phi^T + Q_d`` in place (module docstring).
+    """One covariance step ``P <- Phi P Phi^T + Q_d`` in place.
+
+    INS and IMU-bias states: trapezoidal ``Q_d = (Phi Q_c Phi^T + Q_c) dt / 2``, applied as
+    ``P <- Phi (P + Q_c dt/2) Phi^T + Q_c dt/2``. Clock pair (decoupled from the rest): the exact
+    ``Q_d = [[S_f dt + S_g dt^3/3, S_g dt^2/2], [S_g dt^2/2, S_g dt]]`` (Brown & Hwang 2012,
+    sec. 9.3).
 
     Parameters
     ----------
@@ -462,261 +443,3 @@ def propagate_cross(Pxc, Phi):
     for i in range(n):
         for c in range(nc):
             Pxc[i, c] = out[i, c]
-
-
-# ---- measurement rows ------------------------------------------------------------------------
-@numba.njit(cache=True)
-def _gnss_geometry(lla, v_n, r_e, J, R, v_e, dv_dlat, dv_dlon):
-    """Receiver ECEF position, J = dr_e/dlla, R_en, v_e = R_en v_n and d(R_en v_n)/dlat, /dlon."""
-    _lla_to_ecef(lla, r_e)
-    _jac_ecef_lla(lla, J)
-    _R_en(lla, R)
-    for i in range(3):
-        v_e[i] = R[i, 0] * v_n[0] + R[i, 1] * v_n[1] + R[i, 2] * v_n[2]
-    sl, cl = math.sin(lla[0]), math.cos(lla[0])
-    so, co = math.sin(lla[1]), math.cos(lla[1])
-    vE, vN, vU = v_n[0], v_n[1], v_n[2]
-    # d east/dlat = 0, d north/dlat = -up, d up/dlat = north
-    for i in range(3):
-        dv_dlat[i] = -vN * R[i, 2] + vU * R[i, 1]
-    # d east/dlon = (-co, -so, 0), d north/dlon = (sl so, -sl co, 0), d up/dlon = (-cl so, cl co, 0)
-    dv_dlon[0] = -vE * co + vN * sl * so - vU * cl * so
-    dv_dlon[1] = -vE * so - vN * sl * co + vU * cl * co
-    dv_dlon[2] = 0.0
-
-
-@numba.njit(cache=True)
-def _pr_prr_rows(r_e, J, R, v_e, dv_dlat, dv_dlon, clk, r_sat, v_sat, h_pr, h_prr):
-    """Predicted pseudorange [m] and rate [m/s] of one satellite and their error-state rows.
-
-    ``z_pr = |r_sat - r_rx| + clk_b``;  ``z_prr = (v_sat - v_rx_e) . u + clk_d`` with
-    ``u = (r_sat - r_rx) / |r_sat - r_rx|`` (the simulator's model). ``h_pr`` and ``h_prr``
-    (20,) are overwritten with d z / d (error state).
-    """
-    u = np.empty(3)
-    dv = np.empty(3)
-    rho = 0.0
-    for i in range(3):
-        u[i] = r_sat[i] - r_e[i]
-        rho += u[i] * u[i]
-    rho = math.sqrt(rho)
-    rate = 0.0
-    for i in range(3):
-        u[i] /= rho
-        dv[i] = v_sat[i] - v_e[i]
-        rate += dv[i] * u[i]
-    h_pr[:] = 0.0
-    h_prr[:] = 0.0
-    # dz_prr/dr_rx = -(dv - (dv.u) u)^T / rho ; dz_prr/dv_e = -u^T
-    g = np.empty(3)
-    for i in range(3):
-        g[i] = -(dv[i] - rate * u[i]) / rho
-    for j in range(3):
-        hp = 0.0
-        hr = 0.0
-        for i in range(3):
-            hp -= u[i] * J[i, j]
-            hr += g[i] * J[i, j]
-        h_pr[_I_POS + j] = hp
-        h_prr[_I_POS + j] = hr
-        hv = 0.0
-        for i in range(3):
-            hv -= u[i] * R[i, j]
-        h_prr[_I_VEL + j] = hv
-    for i in range(3):
-        h_prr[_I_POS + 0] -= u[i] * dv_dlat[i]
-        h_prr[_I_POS + 1] -= u[i] * dv_dlon[i]
-    h_pr[_I_CLK] = 1.0
-    h_prr[_I_CLK + 1] = 1.0
-    return rho + clk[0], rate + clk[1]
-
-
-@numba.njit(cache=True)
-def _range_row(r_e, J, r_wing, h):
-    """Predicted host-wingman range [m], LOS unit vector e = (r_host - r_wing)/rho and the row.
-
-    Thesis sec. 4.2: ``rho_hat = |r_host - r_wing|``, row ``e^T J`` on the position errors (the
-    correct geodetic -> ECEF Jacobian, docs/design.md D1). Returns (rho_hat, e); ``h`` (20,)
-    is overwritten.
-    """
-    e = np.empty(3)
-    rho = 0.0
-    for i in range(3):
-        e[i] = r_e[i] - r_wing[i]
-        rho += e[i] * e[i]
-    rho = math.sqrt(rho)
-    h[:] = 0.0
-    if rho <= 0.0:
-        return 0.0, e
-    for i in range(3):
-        e[i] /= rho
-    for j in range(3):
-        s = 0.0
-        for i in range(3):
-            s += e[i] * J[i, j]
-        h[_I_POS + j] = s
-    return rho, e
-
-
-# ---- process noise and initial covariance (Python, run once) ---------------------------------
-def process_noise(spec: SensorSpec) -> np.ndarray:
-    """Diagonal of the continuous process-noise PSD ``G Q_c G^T``, shape (20,).
-
-    * attitude: gyro angle random walk PSD ``arw_rpsd^2`` [rad^2/s] (isotropic, so
-      ``C_nb Q C_nb^T = Q``);
-    * velocity: accelerometer velocity random walk PSD ``vrw_rpsd^2`` [m^2/s^3];
-    * position, gyro constant drift: 0 (random constant);
-    * Markov states: driving PSD ``2 sigma^2 / tau`` (steady-state sd sigma);
-    * clock bias / drift: ``S_f = h0/2``, ``S_g = 2 pi^2 h_-2`` times c^2 -> m^2/s, m^2/s^3.
-    """
-    q = np.zeros(N_STATES)
-    q[ATT] = spec.imu_gyro_arw_rpsd**2
-    q[VEL] = spec.imu_accel_vrw_rpsd**2
-    q[BG_MARKOV] = 2.0 * spec.imu_gyro_markov_sd_radps**2 / spec.imu_gyro_markov_tau_s
-    q[BA_MARKOV] = 2.0 * spec.imu_accel_markov_sd_mps2**2 / spec.imu_accel_markov_tau_s
-    q[CLK_BIAS] = (spec.clock_bias_rpsd * C_M_PER_S) ** 2
-    q[CLK_DRIFT] = (spec.clock_drift_rpsd * C_M_PER_S) ** 2
-    return q
-
-
-def initial_covariance(spec: SensorSpec, lla0) -> np.ndarray:
-    """Initial error covariance P0, shape (20, 20), diagonal.
-
-    Position sd ``spec.init_pos_sd_m`` per ENU axis converted to (lat, lon, h) with the radii
-    at ``lla0``; velocity ``spec.init_vel_sd_mps``; tilt ``spec.init_att_sd_rad``; IMU biases
-    from the IMU description (steady-state sigmas); clock ``c * spec.init_clock_bias_sd_s``
-    [m] and ``c * spec.init_clock_drift_sd_s_per_s`` [m/s].
-    """
-    from fgnav.geodesy import radii
-
-    lat, h = float(lla0[0]), float(lla0[2])
-    R_M, R_N = radii(lat)
-    sd = np.zeros(N_STATES)
-    sd[ATT] = spec.init_att_sd_rad
-    sd[VEL] = spec.init_vel_sd_mps
-    sd[POS] = (
-        spec.init_pos_sd_m / (R_M + h),
-        spec.init_pos_sd_m / ((R_N + h) * math.cos(lat)),
-        spec.init_pos_sd_m,
-    )
-    sd[BG_CONST] = spec.imu_gyro_bias_sd_radps
-    sd[BG_MARKOV] = spec.imu_gyro_markov_sd_radps
-    sd[BA_MARKOV] = spec.imu_accel_markov_sd_mps2
-    sd[CLK_BIAS] = spec.init_clock_bias_sd_s * C_M_PER_S
-    sd[CLK_DRIFT] = spec.init_clock_drift_sd_s_per_s * C_M_PER_S
-    return np.diag(sd**2)
-
-
-# ---- public NumPy wrappers -------------------------------------------------------------------
-def pseudorange_model(r_rx_e, r_sat_e, clk_m):
-    """Pseudorange ``|r_sat - r_rx| + clk`` and its row w.r.t. ``(r_rx_e, clk_m)``.
-
-    Parameters
-    ----------
-    r_rx_e, r_sat_e : array_like, shape (3,)
-        Receiver and (travel-time corrected) satellite ECEF positions [m].
-    clk_m : float
-        Receiver clock bias c * dt [m].
-
-    Returns
-    -------
-    z_hat_m : float
-    H_row : ndarray, shape (4,)
-        ``[-u^T, 1]`` with ``u`` the receiver -> satellite unit vector.
-    """
-    d = np.asarray(r_sat_e, float) - np.asarray(r_rx_e, float)
-    rho = float(np.linalg.norm(d))
-    return rho + float(clk_m), np.concatenate([-d / rho, [1.0]])
-
-
-def pseudorange_rate_model(r_rx_e, v_rx_e, r_sat_e, v_sat_e, clk_drift_mps):
-    """Pseudorange rate ``(v_sat - v_rx) . u + clk_drift`` and its row w.r.t.
-    ``(r_rx_e, v_rx_e, clk_drift_mps)``, shape (7,) (simulator's model, fgnav.sim.simulate)."""
-    d = np.asarray(r_sat_e, float) - np.asarray(r_rx_e, float)
-    rho = float(np.linalg.norm(d))
-    u = d / rho
-    dv = np.asarray(v_sat_e, float) - np.asarray(v_rx_e, float)
-    rate = float(dv @ u)
-    return rate + float(clk_drift_mps), np.concatenate([-(dv - rate * u) / rho, -u, [1.0]])
-
-
-def range_model(r_host_e, r_wing_e):
-    """Host-wingman range ``|r_host - r_wing|`` [m] and its row w.r.t. ``r_host_e`` (3,):
-    ``e^T = (r_host - r_wing)^T / rho`` (thesis sec. 4.2)."""
-    d = np.asarray(r_host_e, float) - np.asarray(r_wing_e, float)
-    rho = float(np.linalg.norm(d))
-    return rho, d / rho
-
-
-def gnss_rows(lla, v_n, clk, r_sat_e, v_sat_e):
-    """Predicted pseudoranges / rates and their error-state Jacobians (what the filter uses).
-
-    Parameters
-    ----------
-    lla : array_like, shape (3,)
-        Estimated receiver position (lat [rad], lon [rad], h [m]).
-    v_n : array_like, shape (3,)
-        Estimated ENU velocity [m/s].
-    clk : array_like, shape (2,)
-        Estimated clock bias [m] and drift [m/s].
-    r_sat_e, v_sat_e : array_like, shape (S, 3)
-        Satellite ECEF positions [m] and velocities [m/s].
-
-    Returns
-    -------
-    z_pr : ndarray, shape (S,)   [m]
-    H_pr : ndarray, shape (S, 20)
-    z_prr : ndarray, shape (S,)  [m/s]
-    H_prr : ndarray, shape (S, 20)
-    """
-    lla = np.ascontiguousarray(lla, float)
-    v_n = np.ascontiguousarray(v_n, float)
-    clk = np.ascontiguousarray(clk, float)
-    r_sat_e = np.ascontiguousarray(np.atleast_2d(r_sat_e), float)
-    v_sat_e = np.ascontiguousarray(np.atleast_2d(v_sat_e), float)
-    S = r_sat_e.shape[0]
-    r_e, v_e, dla, dlo = (np.empty(3) for _ in range(4))
-    J, R = np.empty((3, 3)), np.empty((3, 3))
-    _gnss_geometry(lla, v_n, r_e, J, R, v_e, dla, dlo)
-    z_pr, z_prr = np.empty(S), np.empty(S)
-    H_pr, H_prr = np.empty((S, N_STATES)), np.empty((S, N_STATES))
-    for s in range(S):
-        z_pr[s], z_prr[s] = _pr_prr_rows(
-            r_e, J, R, v_e, dla, dlo, clk, r_sat_e[s], v_sat_e[s], H_pr[s], H_prr[s]
-        )
-    return z_pr, H_pr, z_prr, H_prr
-
-
-def range_rows(lla_host, r_wing_e):
-    """Predicted host-wingman ranges and their error-state rows (thesis sec. 4.2).
-
-    Parameters
-    ----------
-    lla_host : array_like, shape (3,)
-    r_wing_e : array_like, shape (W, 3)
-        Wingman ECEF positions [m].
-
-    Returns
-    -------
-    rho_hat : ndarray, shape (W,) [m]
-    H : ndarray, shape (W, 20)
-    e : ndarray, shape (W, 3)
-        Unit vectors wingman -> host, ECEF.
-    """
-    lla_host = np.ascontiguousarray(lla_host, float)
-    r_wing_e = np.ascontiguousarray(np.atleast_2d(r_wing_e), float)
-    W = r_wing_e.shape[0]
-    r_e, J = np.empty(3), np.empty((3, 3))
-    _lla_to_ecef(lla_host, r_e)
-    _jac_ecef_lla(lla_host, J)
-    rho, H, E = np.empty(W), np.empty((W, N_STATES)), np.empty((W, 3))
-    for i in range(W):
-        rho[i], E[i] = _range_row(r_e, J, r_wing_e[i], H[i])
-    return rho, H, E
-
-
-def pos_cov_ecef(lla, P):
-    """ECEF position (3,) [m] and its covariance ``J P[POS, POS] J^T`` (3, 3) [m^2]."""
-    r, c = np.empty(3), np.empty((3, 3))
-    _pos_cov_ecef(np.ascontiguousarray(lla, float), np.ascontiguousarray(P, float), r, c)
-    return r, c

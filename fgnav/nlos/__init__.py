@@ -7,7 +7,7 @@ from fgnav.nlos.detect import (
     alpha_for_satellites,
     compensate,
 )
-from fgnav.nlos.trilateration import RwghResult, improved_rwgh, rwgh
+from fgnav.nlos.residual_weighting import RwghResult, improved_rwgh, rwgh
 
 __all__ = [
     "ALPHA_TABLE_5_1",

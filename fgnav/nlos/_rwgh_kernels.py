@@ -1,8 +1,9 @@
 """Numba kernels of trilateration and residual weighting (RWGH), one epoch per call.
 
-The algorithm, its equations and every tolerance below are documented in
-:mod:`fgnav.nlos.trilateration` (read its module docstring first); this module only computes.
-Inputs are in that module's local frame (origin at the valid anchors' centroid), in metres:
+The algorithm, its equations and the tolerances below are documented in ``docs/design.md``
+("Trilateration and residual weighting"); the public functions are :mod:`fgnav.nlos.trilateration`
+and :mod:`fgnav.nlos.residual_weighting`. This module only computes. Inputs are in their local
+frame (origin at the valid anchors' centroid), in metres:
 
 ``P`` (m, 3)
     valid anchors in canonical order;
@@ -13,13 +14,12 @@ Inputs are in that module's local frame (origin at the valid anchors' centroid),
 ``mem`` (k,) int
     local indices (ascending) of one subset's anchors.
 
-Subsets are solved one at a time, in the order of the batched numpy implementation that these
-kernels replace (``tests/test_rwgh.py`` keeps it as the reference they are tested against); a
-subset's arithmetic is the same as there, so only the rounding of sums and of the 3x3 solve
-differs (converged fixes agree to ~1e-11 m, results to < 1e-9 m; the test says where rounding
-is amplified). Outputs per subset row: the fix ``X`` (3,) [m], the residual
-``R`` [m^2] (inf if degenerate), the GDOP ``g`` at the fix, ``conv`` (Gauss-Newton met its
-tolerance) and ``gated`` (fix beyond the prior gate).
+Subsets are solved one at a time, with the arithmetic of the batched numpy reference in
+``tests/unit/test_rwgh.py`` (each size's subsets at once), which the tests compare against: only
+the rounding of sums and of the 3x3 solve differs (converged fixes agree to ~1e-11 m, results
+to < 1e-9 m; the test says where rounding is amplified). Outputs per subset row: the fix ``X``
+(3,) [m], the residual ``R`` [m^2] (inf if degenerate), the GDOP ``g`` at the fix, ``conv``
+(Gauss-Newton met its tolerance) and ``gated`` (fix beyond the prior gate).
 
 The drivers return a status: :data:`OK`, or :data:`FULL_FIX_DEGENERATE` when the fix from all
 valid anchors is degenerate (its row then holds it; the caller raises).
@@ -51,7 +51,7 @@ _GN_STEP_TOL_REL = 1e-2
 # contraction c of successive steps, is below 1 nm (+) 1e-2 of the subset's RMS range residual:
 # c ~ residual / range, ~1e-3 for LOS subsets (exact ranges reach ~1e-9 m, 0.15 m noise
 # ~1e-6 m), ~0.1-0.5 for NLOS subsets (linear; cm-level on a fix whose residual is metres). The
-# iteration limits are discussed in the trilateration module docstring.
+# iteration limits: docs/design.md ("Trilateration and residual weighting").
 _GN_DIVERGED_FACTOR = 10.0
 _GN_DAMPING_REL = 1e-12
 # Relative diagonal loading of H^T H: keeps the solve regular on an exactly singular subset

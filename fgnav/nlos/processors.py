@@ -19,7 +19,7 @@ from fgnav import geodesy
 from fgnav.config import NlosConfig
 from fgnav.measurements import Dataset
 from fgnav.nlos.detect import NlosDetector, compensate
-from fgnav.nlos.trilateration import improved_rwgh, rwgh
+from fgnav.nlos.residual_weighting import improved_rwgh, rwgh
 
 __all__ = ["NlosRecord", "DetectCompensate", "Rwgh"]
 
@@ -144,7 +144,7 @@ class Rwgh(_Processor):
             return self._reject(ctx.m, ranges)
         # The prior (host INS prediction) seeds the subset solves and gates subsets whose fix
         # lies far from it; its sigma gets a 1 m floor because the cooperative filter's own
-        # covariance is optimistic (NEES well above 3 with time-correlated wingman errors).
+        # covariance is optimistic with time-correlated wingman errors (docs/design.md D10).
         prior_sd = max(float(np.sqrt(np.trace(ctx.host_cov_ecef_pred_m2) / 3.0)), 1.0)
         try:
             if self.improved:

@@ -65,7 +65,7 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
     gyro_bias = np.empty((U, K, 3))
     accel_bias = np.empty((U, K, 3))
     say("truth and inverse strapdown")
-    # The closed-form path once for the swarm, then one UAV at a time (memory stays ~1 GB).
+    # The closed-form path once for the swarm, then one UAV at a time (bounded memory).
     p_t, v_t, a_t = path.tangent_state(t_ext)
     for u in range(U):
         tr = truth_from_tangent(path.origin_lla, t_ext, p_t[u : u + 1], v_t[u : u + 1],
