@@ -7,6 +7,32 @@ import pytest
 from fgnav.scenario import load_scenario
 from fgnav.sim import simulate
 
+# Every sensor exact: IMU readings are the ideal ones, GNSS pseudoranges and rates without white
+# noise, a receiver clock that neither wanders nor starts off, an exact initial solution
+# (position, velocity, attitude, clock bias and drift), UWB ranges without noise, NLOS or the
+# range-proportional clock-drift error.
+_NOISE_FREE = (
+    "imu.noise_free=true",
+    "gnss.pr_sigma_m=0",
+    "gnss.prr_sigma_mps=0",
+    "gnss.clock_h0=0",
+    "gnss.clock_h_2=0",
+    "gnss.clock_bias_init_sd_s=0",
+    "gnss.clock_drift_init_sd=0",
+    "init.pos_sd_m=0",
+    "init.vel_sd_mps=0",
+    "init.att_sd_deg=[0, 0, 0]",
+    "uwb.sigma_m=0",
+    "uwb.nlos_links=0",
+    "uwb.clock_drift_ratio=0",
+)
+
+
+@pytest.fixture(scope="session")
+def noise_free_overrides() -> list[str]:
+    """Scenario overrides that make every sensor and the initial solution exact."""
+    return list(_NOISE_FREE)
+
 
 @pytest.fixture(scope="session")
 def quick_ds():
@@ -20,3 +46,9 @@ def quick_ds_600():
     return simulate(
         load_scenario("quick", ["gnss.host_visible=3"], seed=2, duration_s=600.0)
     )
+
+
+@pytest.fixture(scope="session")
+def noise_free_ds(noise_free_overrides):
+    """`quick` with every sensor exact (:func:`noise_free_overrides`), 40 s, seed 1."""
+    return simulate(load_scenario("quick", noise_free_overrides, duration_s=40.0))

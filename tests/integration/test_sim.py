@@ -57,15 +57,6 @@ def test_imu_white_noise_matches_spec(quick_ds):
         assert sd == pytest.approx(expected, rel=0.02)  # 2%: ~3.6e5 samples
 
 
-def test_gauss_markov_statistics():
-    rng = np.random.default_rng(0)
-    x = sensors.gauss_markov(400_000, 2.0, 50.0, 0.5, rng, (4,))
-    assert np.std(x) == pytest.approx(2.0, rel=0.05)
-    lag = 100  # one correlation time
-    r = np.mean(x[:-lag] * x[lag:]) / np.var(x)
-    assert r == pytest.approx(np.exp(-1.0), abs=0.05)
-
-
 def test_uwb_los_noise_and_clock_drift(quick_ds):
     ds = quick_ds
     los = ~ds.truth.uwb_nlos
@@ -164,16 +155,6 @@ def test_satellite_positions_are_travel_time_corrected(quick_ds):
     np.testing.assert_allclose(radius, 26_559_710.0, rtol=1e-9)  # circular orbits
     speed = np.linalg.norm(ds.gnss_sat_vel_ecef_mps, axis=-1)
     assert 2500.0 < speed.min() and speed.max() < 4500.0
-
-
-def test_clock_model_statistics():
-    g = load_scenario("quick").gnss
-    rng = np.random.default_rng(1)
-    b, d = sensors.clock_states(g, 400, 1000, 1.0, rng)
-    # Drift is a random walk: var(d_k - d_0) = S_g k dt.
-    dd = d[:, -1] - d[:, 0]
-    assert np.var(dd) == pytest.approx(g.clock_drift_rpsd**2 * 999, rel=0.2)
-    assert np.std(b[:, 0]) == pytest.approx(g.clock_bias_init_sd_s, rel=0.2)
 
 
 def test_same_seed_same_data_other_seed_differs():

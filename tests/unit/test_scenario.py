@@ -1,14 +1,12 @@
-"""Scenario validation, overrides and the CLI's exit status 2 on configuration errors."""
+"""Scenario validation and overrides, the dataset loader's checks, and the docs' key tables."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import tomllib
 
 import numpy as np
 import pytest
 
-from fgnav.cli import main
 from fgnav.errors import DataError
 from fgnav.measurements import load_dataset, save_dataset
 from fgnav.scenario import (
@@ -32,14 +30,37 @@ def test_shipped_scenarios_load(name):
     assert s.duration_s == (120.0 if name == "quick" else 3600.0)
 
 
-def test_required_keys_exist():
-    s = load_scenario("quick")
-    for key in ("duration_s", "seed", "swarm.wingmen", "imu.rate_hz", "gnss.host_visible",
-                "gnss.wingman_visible", "uwb.rate_hz", "uwb.sigma_m", "uwb.nlos_links",
-                "uwb.nlos_error_m", "uwb.nlos_duration_s"):
-        obj = s
-        for part in key.split("."):
-            obj = getattr(obj, part)
+# Keys the thesis' experiments set, each with a valid value other than its default.
+THESIS_KEYS = {
+    "duration_s": ("200", 200.0),
+    "seed": ("7", 7),
+    "swarm.wingmen": ("12", 12),
+    "imu.rate_hz": ("200", 200.0),
+    "gnss.host_visible": ("3", 3),
+    "gnss.wingman_visible": ("6", 6),
+    "uwb.rate_hz": ("20", 20.0),
+    "uwb.sigma_m": ("0.3", 0.3),
+    "uwb.nlos_links": ("[1, 3]", (1, 3)),
+    "uwb.nlos_error_m": ("[10, 20]", (10.0, 20.0)),
+    "uwb.nlos_duration_s": ("[2, 5]", (2.0, 5.0)),
+}
+
+
+def _get(s, key):
+    for part in key.split("."):
+        s = getattr(s, part)
+    return s
+
+
+@pytest.mark.parametrize("key", THESIS_KEYS)
+def test_thesis_keys_can_be_set_and_round_trip(key):
+    """Each key the thesis' experiments vary exists, is applied by ``--set`` and survives the
+    TOML copy a dataset stores."""
+    text, value = THESIS_KEYS[key]
+    assert _get(load_scenario("quick"), key) != value  # the override must change something
+    s = load_scenario("quick", [f"{key}={text}"])
+    assert _get(s, key) == value
+    assert _get(scenario_from_dict(tomllib.loads(scenario_to_toml(s))), key) == value
 
 
 @pytest.mark.parametrize(
@@ -84,8 +105,6 @@ def test_overrides_seed_duration_and_round_trip():
                       duration_s=30.0)
     assert s.uwb.nlos_links == (4, 4) and s.gnss.wingman_visible == 6
     assert s.seed == 5 and s.duration_s == 30.0
-    import tomllib
-
     assert scenario_from_dict(tomllib.loads(scenario_to_toml(s))) == s
 
 
@@ -94,49 +113,6 @@ def test_malformed_toml_is_a_scenario_error(tmp_path):
     p.write_text("duration_s = = 3\n")
     with pytest.raises(ScenarioError, match="malformed TOML"):
         load_scenario(p)
-
-
-def test_cli_exit_status_2_names_the_key(tmp_path, capsys):
-    rc = main(["simulate", "quick", "--set", "uwb.sigma_m=-1", "-o", str(tmp_path / "x.npz")])
-    assert rc == 2
-    err = capsys.readouterr().err
-    assert "uwb.sigma_m" in err and "Traceback" not in err
-    assert main(["simulate", "nosuchscenario", "-o", str(tmp_path / "x.npz")]) == 2
-    assert not (tmp_path / "x.npz").exists()
-
-
-def test_run_shorter_than_the_warmup_is_refused_up_front(tmp_path, capsys):
-    out = tmp_path / "run"
-    rc = main(["run", "quick", "--duration", "30", "-q", "--no-figures", "--out", str(out)])
-    assert rc == 2
-    err = capsys.readouterr().err
-    assert "duration_s" in err and "warm-up" in err and "Traceback" not in err
-    assert not out.exists()
-
-
-def test_cli_subprocess_no_traceback(tmp_path):
-    r = subprocess.run(
-        [sys.executable, "-m", "fgnav.cli", "run", "quick", "--set", "gnss.host_visible=99"],
-        capture_output=True, text=True, timeout=120,
-    )
-    assert r.returncode == 2
-    assert "gnss.host_visible" in r.stderr and "Traceback" not in r.stderr
-
-
-def test_simulate_writes_loadable_dataset(tmp_path, capsys):
-    out = tmp_path / "d.npz"
-    assert main(["simulate", "quick", "--duration", "10", "--seed", "3", "-o", str(out)]) == 0
-    with np.load(out, allow_pickle=False) as z:
-        assert "scenario_toml" in z.files and z["imu_gyro_radps"].shape == (10, 1001, 3)
-    ds = load_dataset(out)
-    assert ds.scenario.seed == 3 and ds.scenario.duration_s == 10.0
-    assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]  # no temporary left behind
-    # Same scenario + seed -> identical file contents.
-    out2 = tmp_path / "e.npz"
-    assert main(["simulate", "quick", "--duration", "10", "--seed", "3", "-o", str(out2)]) == 0
-    with np.load(out, allow_pickle=False) as a, np.load(out2, allow_pickle=False) as b:
-        for k in a.files:
-            np.testing.assert_array_equal(a[k], b[k])
 
 
 def test_dataset_loader_checks_shapes(tmp_path, quick_ds):
@@ -166,7 +142,7 @@ def test_dataset_doc_lists_every_array():
 
     from fgnav.measurements import MEASUREMENT_ARRAYS, SPEC_FIELDS, TRUTH_ARRAYS
 
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "dataset.md").read_text()
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "dataset.md").read_text()
     for name, (shape, _) in {**MEASUREMENT_ARRAYS, **TRUTH_ARRAYS}.items():
         assert f"`{name}` | ({shape})" in doc, name
     for name in SPEC_FIELDS:
@@ -177,7 +153,7 @@ def test_readme_lists_every_scenario_key():
     import dataclasses
     from pathlib import Path
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     rows = {line.split("|")[1].strip().strip("`"): line for line in readme.splitlines()
             if line.startswith("| `")}
     s = scenario_from_dict({})
