@@ -58,16 +58,40 @@ def test_noise_free_filters_stay_on_truth(noise_free_overrides):
 # ---- tier 3: statistical consistency -----------------------------------------------------------
 
 
+# What the wingmen's TC filters read: their own rows (UAVs 1..W) of these, and the satellites.
+_WINGMAN_ROWS = ("imu_gyro_radps", "imu_accel_mps2", "gnss_pr_m", "gnss_prr_mps", "init_lla",
+                 "init_vel_enu_mps", "init_quat_nb", "init_clock_bias_s",
+                 "init_clock_drift_s_per_s")
+_SHARED = ("t_imu_s", "t_uwb_s", "gnss_imu_index", "uwb_imu_index", "gnss_sat_ecef_m",
+           "gnss_sat_vel_ecef_mps")
+
+
+def _same_wingman_inputs(a, b) -> bool:
+    return (a.spec == b.spec
+            and all(np.array_equal(getattr(a, n)[1:], getattr(b, n)[1:], equal_nan=True)
+                    for n in _WINGMAN_ROWS)
+            and all(np.array_equal(getattr(a, n), getattr(b, n), equal_nan=True)
+                    for n in _SHARED))
+
+
 @pytest.fixture(scope="module")
 def los_runs():
-    """LOS-only UWB, host on 8 and on 3 satellites, two seeds, 450 s; filters run once."""
+    """LOS-only UWB, host on 8 and on 3 satellites, two seeds, 450 s; filters run once.
+
+    The host's satellite count changes only the host's data (independent random streams per
+    UAV), so the wingmen's filters of a seed run once when their inputs are identical.
+    """
     out = {}
-    for n_sat in (8, 3):
-        for seed in (1, 2):
+    for seed in (1, 2):
+        first = None
+        for n_sat in (8, 3):
             ds = simulate(load_scenario(
                 "quick", [f"gnss.host_visible={n_sat}", "uwb.nlos_links=0"],
                 seed=seed, duration_s=450.0))
-            wing = ekf.run_wingmen(ds)
+            if first is not None and _same_wingman_inputs(first["ds"], ds):
+                wing = first["wing"]
+            else:
+                wing = ekf.run_wingmen(ds)
             out[n_sat, seed] = dict(
                 ds=ds,
                 wing=wing,
@@ -75,6 +99,7 @@ def los_runs():
                 coop=ekf.run_cooperative(ds, wing),
                 thesis=ekf.run_cooperative(ds, wing, ekf.EkfConfig(wingman_error_tau_s=0.0)),
             )
+            first = first or out[n_sat, seed]
     return out
 
 

@@ -181,7 +181,10 @@ def test_gaussian_ranges_merge_into_one_factor_per_link_and_keyframe(quick_ds):
         assert np.max(np.linalg.norm(a.ecef - b.ecef, axis=-1)) < 1e-3
 
 
-@pytest.mark.parametrize("mode", ["host", "swarm"])
+# The swarm case (10 UAVs, every update relinearised, twice) is the longest graph test; the host
+# case checks the same following of the full iSAM2, and the swarm's re-anchoring is checked by
+# test_reanchoring_keeps_estimate_and_covariance[swarm-drift].
+@pytest.mark.parametrize("mode", ["host", pytest.param("swarm", marks=pytest.mark.slow)])
 def test_sliding_window_isam2_follows_full_isam2(quick_ds, mode):
     """The sliding-window iSAM2 re-anchored on marginal priors (window 20 s, lag 5 s) follows
     the causal solution of the full-history iSAM2. Both relinearise every update here (with the
