@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from fgnav.config import EstimatorConfig
 from fgnav.errors import ConfigError
-from fgnav.nlos.trilateration import classic_solve_count, improved_solve_count
+from fgnav.nlos.residual_weighting import classic_solve_count, improved_solve_count
 from fgnav.pipelines import catalogue
 from fgnav.pipelines.graph import GRAPH_ESTIMATORS
 
