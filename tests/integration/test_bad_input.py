@@ -359,6 +359,8 @@ def test_out_under_a_file(tmp_path, capsys):
     _refused(capsys, ["simulate", "quick", "-o", str(f / "d.npz")], "not a folder")
     _refused(capsys, ["run", "quick", "--duration", "70", "--out", str(f / "sub")],
              "not a folder")
+    _refused(capsys, ["sweep", "sweep_quick", "--workers", "1", "--out", str(f / "sw")],
+             "not a folder")
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
