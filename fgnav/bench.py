@@ -61,10 +61,9 @@ EKF_ESTIMATORS = ("tc", "ekf")
 DEFAULT_GRAPH = ("isam2:irwgh", "isam2:acauchy", "fixedlag:acauchy", "swarm-sliding:acauchy")
 """Graph pipelines timed by default."""
 
-# The full-history swarm solvers (swarm-isam2, swarm-batch) are left out of the default on the
-# full 3600 s scenario: a 10-UAV hour in full-history iSAM2 grows to 17.8 GB of memory and its
-# update time grows with the history (64 ms mean over the hour, measured); the sliding-window
-# swarm iSAM2 stays at 1.4 GB. Time them on request with --pipelines.
+# The full-history swarm solvers (swarm-isam2, swarm-batch) are left out of the default: their
+# memory and update time grow with the history over the thesis hour (docs/results.md,
+# "Runtime"). Time them on request with --pipelines.
 
 
 def default_pipelines() -> list[str]:

@@ -14,6 +14,7 @@ import threading
 import time
 from pathlib import Path
 
+from fgnav import __version__
 from fgnav.apps.fuse import PIPELINES as FUSE_PIPELINES
 from fgnav.apps.fuse import run_fuse
 from fgnav.bench import bench_to_file, format_summary
@@ -224,8 +225,6 @@ def build_parser() -> argparse.ArgumentParser:
         description="Cooperative navigation of UAV swarms in NLOS environments: simulate, run the"
         " thesis EKF and GTSAM factor-graph pipelines, compare.",
     )
-    from fgnav import __version__
-
     p.add_argument("--version", action="version", version=f"fgnav {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
