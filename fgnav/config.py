@@ -235,6 +235,18 @@ class GraphSection:
     imu_bias_model: str = config_field(
         "random-walk", "IMU biases: CombinedImuFactor random walks, or ImuFactor with the"
         " accelerometer's Gauss-Markov transition", choices=("random-walk", "gauss-markov"))
+    gnss_error_states: bool = config_field(
+        False, "true: a Gauss-Markov pseudorange-correction variable per satellite and keyframe,"
+        " shared by the graph's UAVs (fgnav.graph.factors_gnss_error)")
+    gnss_error_sd_m: float = config_field(
+        0.0, "steady-state 1-sigma of each satellite's correlated pseudorange error [m]"
+        " (0: sqrt(gnss_pr_sd_m^2 - gnss_white_sd_m^2) of the dataset)", lo=0.0)
+    gnss_error_tau_s: float = config_field(
+        1800.0, "correlation time of the correlated pseudorange error [s]", lo=0.0,
+        lo_open=True, allow_inf=True)
+    gnss_white_sd_m: float = config_field(
+        0.6, "pseudorange white-noise 1-sigma beside the error states [m]", lo=0.0,
+        lo_open=True)
 
     def __post_init__(self):
         _check_instance(self, "graph.")

@@ -183,6 +183,32 @@ class GnssConfig:
     clock_drift_init_sd: float = _f(1e-7, "initial receiver clock drift 1-sigma [s/s]", lo=0.0)
     outage_start_s: float = _f(-1.0, "start of a full GNSS outage for every UAV [s]; <0: none")
     outage_duration_s: float = _f(0.0, "duration of that outage [s]", lo=0.0)
+    error_model: str = _f(
+        "white", "pseudorange error model: 'white' (pr_sigma_m, prr_sigma_mps) or 'realistic'"
+        " (the correlated components below; fgnav.sim.gnss_errors)",
+        choices=("white", "realistic"))
+    sisre_sd_m: float = _f(0.6, "'realistic': signal-in-space range error 1-sigma [m]", lo=0.0)
+    sisre_tau_s: float = _f(7200.0, "'realistic': SISRE correlation time [s]", lo=0.0,
+                            lo_open=True)
+    iono_zenith_sd_m: float = _f(
+        1.5, "'realistic': zenith ionosphere residual after Klobuchar, 1-sigma [m]", lo=0.0)
+    iono_tau_s: float = _f(1800.0, "'realistic': ionosphere residual correlation time [s]",
+                           lo=0.0, lo_open=True)
+    tropo_zenith_sd_m: float = _f(
+        0.12, "'realistic': zenith troposphere residual 1-sigma [m]", lo=0.0)
+    tropo_tau_s: float = _f(3600.0, "'realistic': troposphere residual correlation time [s]",
+                            lo=0.0, lo_open=True)
+    multipath_sd_m: float = _f(
+        0.13, "'realistic': code multipath 1-sigma at high elevation [m]", lo=0.0)
+    multipath_low_elev_sd_m: float = _f(
+        0.53, "'realistic': extra multipath 1-sigma at 0 deg elevation [m]", lo=0.0)
+    multipath_elev_scale_deg: float = _f(
+        10.0, "'realistic': elevation scale of the extra multipath [deg]", lo=0.0, lo_open=True)
+    multipath_tau_s: float = _f(20.0, "'realistic': multipath correlation time [s]", lo=0.0,
+                                lo_open=True)
+    receiver_noise_sd_m: float = _f(0.4, "'realistic': white code noise 1-sigma [m]", lo=0.0)
+    receiver_rate_noise_sd_mps: float = _f(
+        0.03, "'realistic': white pseudorange-rate noise 1-sigma [m/s]", lo=0.0)
 
     @property
     def n_constellation(self) -> int:

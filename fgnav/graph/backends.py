@@ -87,7 +87,8 @@ class Backend(Protocol):
 
 def threshold_map():
     """Per-type relinearisation thresholds, every key type covered: poses 0.01 rad / 0.5 m,
-    velocities 0.5 m/s, biases 1e-3, clocks 1e-7 s (30 m), wingman points 1 m."""
+    velocities 0.5 m/s, biases 1e-3, clocks 1e-7 s (30 m), wingman points 1 m,
+    pseudorange corrections 0.5 m."""
     tm = gtsam.ISAM2ThresholdMap()
     tm.insert(("x", np.array([0.01, 0.01, 0.01, 0.5, 0.5, 0.5])))
     tm.insert(("v", np.full(3, 0.5)))
@@ -95,6 +96,7 @@ def threshold_map():
     tm.insert(("c", np.array([1e-7])))
     tm.insert(("d", np.array([1e-7])))
     tm.insert(("l", np.full(3, 1.0)))
+    tm.insert(("g", np.array([0.5])))
     return tm
 
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from fgnav.graph import keys as K
 from fgnav.graph import model
+from fgnav.graph.factors_gnss_error import GnssErrorModel, pseudorange_factor
 from fgnav.graph.settings import GraphSensorSettings
 from fgnav.measurements import Dataset
 
@@ -90,9 +91,13 @@ _ZERO3 = np.zeros(3)
 
 
 def gnss_factors(ds: Dataset, u: int, k: int, e: int | None, st: gtsam.NavState,
-                 frame: model.TangentFrame, noise: GnssNoise, *, use_doppler: bool) -> list:
+                 frame: model.TangentFrame, noise: GnssNoise, *, use_doppler: bool,
+                 error_model: GnssErrorModel | None = None) -> list:
     """Pseudorange and Doppler factors of UAV ``u`` at keyframe ``k`` from GNSS epoch ``e``
     (None: no epoch), as ``(factor, "gnss")``.
+
+    With ``error_model`` the pseudorange factors also take satellite ``s``'s correction
+    g(s, k) (:func:`.factors_gnss_error.pseudorange_factor`) at its white sigma.
 
     ``st``: the predicted state at k; the Sagnac corrections (:func:`.model.sagnac_m`,
     :func:`.model.sagnac_rate_mps`) and the Doppler's receiver position/velocity are taken at
@@ -115,8 +120,12 @@ def gnss_factors(ds: Dataset, u: int, k: int, e: int | None, st: gtsam.NavState,
     ecef_T_nav = frame.ecef_T_nav
     for si in vis:
         meas = float(pr[si] + model.sagnac_m(sat[si], r_rx))
-        out.append((gtsam.PseudorangeFactorArm(xk, ck, meas, sat[si], _LEVER, ecef_T_nav, 0.0,
-                                               noise.pr_noise), "gnss"))
+        if error_model is None:
+            out.append((gtsam.PseudorangeFactorArm(xk, ck, meas, sat[si], _LEVER, ecef_T_nav,
+                                                   0.0, noise.pr_noise), "gnss"))
+        else:
+            out.append((pseudorange_factor(xk, ck, int(si), k, meas, sat[si], _LEVER,
+                                           ecef_T_nav, error_model), "gnss"))
         if use_doppler and (k > 0 or noise.drift_clock) and np.isfinite(prr[si]):
             rate = float(prr[si] + model.sagnac_rate_mps(sat[si], satv[si], r_rx, v_rx))
             ckp = K.clock_back_key(u, k) if noise.drift_clock else K.clock_key(u, k - 1)

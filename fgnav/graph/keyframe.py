@@ -12,6 +12,7 @@ import gtsam
 import numpy as np
 
 from fgnav.graph import factors_gnss as FG
+from fgnav.graph import factors_gnss_error as FGE
 from fgnav.graph import factors_imu as FI
 from fgnav.graph import factors_uwb as FU
 from fgnav.graph import keys as K
@@ -111,6 +112,16 @@ class KeyframeBuilder:
                                    clock_sd_floor_s=cfg.clock_sd_floor_s)
         self.bias_phi, self.bias_sd = model.bias_transition(sensors, self.kf_dt_s)
         self.range_noise = FU.RangeNoise(cfg.kernel, cfg.kernel_width)
+        # Pseudorange corrections (gnss_error_states): one chain per satellite, linked
+        # between consecutive GNSS keyframes (gnss_step keyframes apart).
+        self.gnss_step = max(1, int(round(cfg.keyframe_hz / sensors.gnss_rate_hz)))
+        self.gnss_err = None
+        if cfg.gnss_error_states:
+            self.gnss_err = FGE.gnss_error_model(
+                sensors.pr_sigma_m, cfg.gnss_error_sd_m, cfg.gnss_error_tau_s,
+                cfg.gnss_white_sd_m, self.gnss_step * self.kf_dt_s)
+        self.gnss_err_last: dict[int, int] = {}  # satellite -> newest keyframe of its chain
+        self.gnss_err_est: dict[int, float] = {}  # satellite -> estimate there [m]
         # Wingmen's shared positions in the tangent frame, once.
         self.wing_t = (None if wingmen is None
                        else [frame.to_t(w.ecef) for w in wingmen])
@@ -135,7 +146,14 @@ class KeyframeBuilder:
                 keys.append(K.clock_key(u, a - 1))
         keys += [K.point_key(w, end.k) for w, end in self.chains.items()
                  if a - self.max_gap_kf <= end.k <= a]
+        keys += [K.gnss_error_key(s, kk) for s, kk in self.gnss_err_last.items()
+                 if 0 <= a - kk < self.gnss_step]
         return keys
+
+    def gnss_error_keys(self, k: int) -> list[tuple[int, int]]:
+        """``(satellite, key)`` of the pseudorange corrections of keyframe ``k``."""
+        return [(s, K.gnss_error_key(s, kk)) for s, kk in self.gnss_err_last.items()
+                if kk == k]
 
     def build(self, k: int):
         """Keyframe ``k``'s ``(graph, values, kinds, pred)``: its new factors, the initial
@@ -206,8 +224,10 @@ class KeyframeBuilder:
                 vals.insert(bk, step.bias_guess)
                 vals.insert(ck, float(clk_pred))
             for f, kind in FG.gnss_factors(ds, u, k, lay.kf_gnss[k], pred[u], self.frame,
-                                           noise, use_doppler=cfg.use_doppler):
+                                           noise, use_doppler=cfg.use_doppler,
+                                           error_model=self.gnss_err):
                 add(f, kind)
+        err_links = self._gnss_error_variables(k, add, vals)
         if k > 0 and not self.drift_clock:
             self.est_prev_clk = {u: self.est[u][3] for u in self.uavs}
         else:
@@ -222,8 +242,31 @@ class KeyframeBuilder:
                 add(FG.clock_difference_factor(u, k, noise, sensors, lin), "clock")
         for u in bias_uavs:
             add(FI.bias_transition_factor(u, k, self.bias_phi, self.bias_sd, lin), "bias")
+        for s, k_prev in err_links:
+            add(FGE.chain_link(s, k_prev, k, self.gnss_err, lin), "gnss error")
         self.n_factors += graph.size()
         return graph, vals, kinds, pred
+
+    def _gnss_error_variables(self, k, add, vals) -> list[tuple[int, int]]:
+        """Insert the corrections g(s, k) of the satellites any UAV tracks at keyframe ``k``
+        (initial guess: phi times the previous estimate, or 0), add the start prior of each new
+        chain; return ``(satellite, previous keyframe)`` of the chains that continue."""
+        e = self.layout.kf_gnss[k]
+        if self.gnss_err is None or e is None:
+            return []
+        tracked = np.isfinite(self.ds.gnss_pr_m[self.uavs, e]).any(axis=0)
+        links = []
+        for s in np.flatnonzero(tracked).tolist():
+            k_prev = self.gnss_err_last.get(s)
+            if k_prev is not None and k - k_prev == self.gnss_step:
+                guess = self.gnss_err.phi * self.gnss_err_est.get(s, 0.0)
+                links.append((s, k_prev))
+            else:
+                guess = 0.0
+                add(FGE.chain_start_prior(s, k, self.gnss_err), "prior")
+            vals.insert(K.gnss_error_key(s, k), float(guess))
+            self.gnss_err_last[s] = k
+        return links
 
     def _wingman_point(self, w_uav, k, p_w_t, cov_e, add, vals):
         wp = FU.wingman_point(w_uav, k, p_w_t, cov_e, self.chains.get(w_uav),

@@ -8,8 +8,13 @@
 | ``clock_key(u, k)`` | double | receiver clock bias [s] (gtsam's GNSS factors want seconds) |
 | ``clock_back_key(u, k)`` | double | ``b_k - T d_k`` [s] (T keyframe interval, d_k drift) |
 | ``point_key(u, k)`` | Point3 | wingman ``u``'s position as seen by the host-centric graph [m] |
+| ``gnss_error_key(s, k)`` | double | correction of satellite ``s``'s pseudoranges [m] |
 
-UAV labels are ``'a' + u`` (u < 26).
+A correction is minus the satellite's correlated pseudorange error, shared by every UAV of
+the graph (:mod:`.factors_gnss_error`).
+
+UAV labels are ``'a' + u`` (u < 26); a ``gnss_error_key``'s label is the satellite index
+(s < 256).
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ from __future__ import annotations
 import gtsam
 
 __all__ = ["pose_key", "vel_key", "bias_key", "clock_key", "clock_back_key", "point_key",
-           "describe_key", "TYPE_CHARS"]
+           "gnss_error_key", "describe_key", "TYPE_CHARS"]
 
 TYPE_CHARS = ("x", "v", "b", "c", "d", "l")
 _BASE = ord("a")
@@ -60,7 +65,22 @@ def point_key(uav: int, k: int) -> int:
     return _key("l", uav, k)
 
 
+_ERROR_CHAR = "g"
+
+
+def gnss_error_key(sat: int, k: int) -> int:
+    """Pseudorange correction of satellite column ``sat`` (0..255) at keyframe ``k``."""
+    if not 0 <= sat < 256:
+        raise ValueError(f"satellite index {sat} outside 0..255")
+    if not 0 <= k < 1 << _INDEX_BITS:
+        raise ValueError(f"keyframe index {k} outside 0..2^48")
+    return (ord(_ERROR_CHAR) << (_INDEX_BITS + 8)) | (sat << _INDEX_BITS) | k
+
+
 def describe_key(key: int) -> str:
-    """Human-readable ``x[uav 0, k 17]`` (gtsam's own formatter prints LabeledSymbols badly)."""
+    """Human-readable ``x[uav 0, k 17]`` or ``g[sat 5, k 17]`` (gtsam's own formatter prints
+    LabeledSymbols badly)."""
     s = gtsam.LabeledSymbol(key)
+    if chr(s.chr()) == _ERROR_CHAR:
+        return f"{_ERROR_CHAR}[sat {s.label()}, k {s.index()}]"
     return f"{chr(s.chr())}[uav {s.label() - _BASE}, k {s.index()}]"

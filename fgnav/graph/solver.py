@@ -92,6 +92,8 @@ class _Reader:
             if self.drift_clock:
                 clk = (clk, b.scalar(K.clock_back_key(u, k)))
             self.builder.est[u] = (self.newest_pose[u], vel, bias, clk)
+        for s, key in self.builder.gnss_error_keys(k):
+            self.builder.gnss_err_est[s] = b.scalar(key)
 
 
 def _solution(frame: model.TangentFrame, u, t, pos_t, vel_t, cov_t, mode) -> Solution:

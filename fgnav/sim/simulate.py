@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from fgnav import geodesy, ins
@@ -9,7 +11,7 @@ from fgnav.constants import C_M_PER_S, DEG
 from fgnav.measurements import Dataset, SensorSpec, Truth
 from fgnav.rotations import dcm_to_quat_wxyz, exp_so3
 from fgnav.scenario import Scenario
-from fgnav.sim import sensors
+from fgnav.sim import gnss_errors, sensors
 from fgnav.sim.trajectory import make_swarm_path, truth_from_tangent
 
 __all__ = ["simulate"]
@@ -105,6 +107,12 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
     pr = np.full((U, E, S), np.nan)
     prr = np.full((U, E, S), np.nan)
     outage = (t_gnss >= g.outage_start_s) & (t_gnss < g.outage_start_s + g.outage_duration_s)
+    realistic = g.error_model == "realistic"
+    if realistic:  # a 6th child of the seed: the five streams above stay as they are
+        ss_err = ss.spawn(1)[0]
+        ss_common, *ss_rx = ss_err.spawn(1 + U)
+        common = gnss_errors.draw_common(g, E, S, 1.0 / g.rate_hz, np.random.default_rng(ss_common))
+        el_tracked = []
     for u in range(U):
         r_rx = truth_ecef[u, idx_g]
         elev = sensors.elevations(sat_e, r_rx)
@@ -118,8 +126,13 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
         v_rx_e = np.einsum("eij,ej->ei", geodesy.R_en_from_lla(truth_lla[u, idx_g]),
                            truth_vel[u, idx_g])
         rate = np.einsum("esk,esk->es", sat_v - v_rx_e[:, None, :], los)
-        n_pr = rng_gnss.standard_normal((E, S)) * g.pr_sigma_m
-        n_prr = rng_gnss.standard_normal((E, S)) * g.prr_sigma_mps
+        if realistic:
+            n_pr, n_prr = gnss_errors.receiver_errors(g, common, elev, 1.0 / g.rate_hz,
+                                                      np.random.default_rng(ss_rx[u]))
+            el_tracked.append(elev[vis])
+        else:
+            n_pr = rng_gnss.standard_normal((E, S)) * g.pr_sigma_m
+            n_prr = rng_gnss.standard_normal((E, S)) * g.prr_sigma_mps
         pr_u = rng_m + C_M_PER_S * clk_b[u][:, None] + n_pr
         prr_u = rate + C_M_PER_S * clk_d[u][:, None] + n_prr
         pr[u][vis] = pr_u[vis]
@@ -150,6 +163,10 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
     # Attitude error phi (ENU tilt): C_nb_est = exp(-[phi x]) C_nb_true (fgnav.ekf convention).
     init_quat = dcm_to_quat_wxyz(exp_so3(-phi) @ C0)
 
+    spec = SensorSpec.from_scenario(s)
+    if realistic:  # the model's total 1-sigma over the tracked measurements
+        sd_pr, sd_prr = gnss_errors.spec_sd(g, np.concatenate(el_tracked), 1.0 / g.rate_hz)
+        spec = dataclasses.replace(spec, gnss_pr_sd_m=sd_pr, gnss_prr_sd_mps=sd_prr)
     truth = Truth(
         gyro_radps=truth_gyro,
         accel_mps2=truth_accel,
@@ -183,7 +200,7 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
         init_quat_nb=init_quat,
         init_clock_bias_s=np.zeros(U),
         init_clock_drift_s_per_s=np.zeros(U),
-        spec=SensorSpec.from_scenario(s),
+        spec=spec,
         truth=truth,
         scenario=s,
     )

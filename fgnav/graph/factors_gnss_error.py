@@ -1,0 +1,91 @@
+"""Per-satellite pseudorange-correction variables (``GraphConfig.gnss_error_states``).
+
+The pseudorange of satellite ``s`` at keyframe ``k`` is modelled as
+
+    rho = |r_sat - r_ant| + c dt_u - g(s,k) + n,   n ~ N(0, gnss_white_sd_m^2)
+
+with ``g(s,k)`` = :func:`fgnav.graph.keys.gnss_error_key` a double [m], minus the satellite's
+correlated error (a correction, in the sign convention of gtsam's
+``DifferentialPseudorangeFactorArm``, whose residual is exactly this), one variable per
+satellite and keyframe shared by every UAV of the graph (in the swarm graph the common part
+of the swarm's errors; in the host-centric graph the host's). Each satellite's corrections
+form a first-order Gauss-Markov chain (Brown & Hwang 2012, sec. 4.2.1):
+
+    g(s,k0) ~ N(0, sd^2) at the start of a chain,
+    g(s,k) - phi g(s,k') ~ N(0, sd^2 (1 - phi^2)),  phi = exp(-(t_k - t_k') / tau)
+
+between consecutive GNSS keyframes k' < k; a satellite that was not tracked at the previous
+GNSS keyframe starts a new chain. The chain factors are linear (``LinearContainerFactor`` of
+a ``JacobianFactor``, :func:`.model.linear_clock_factor`), so no Python callback runs in the
+solver.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+
+from fgnav.graph import keys as K
+from fgnav.graph import model
+
+__all__ = ["GnssErrorModel", "gnss_error_model", "pseudorange_factor", "chain_start_prior",
+           "chain_link"]
+
+
+@dataclass(frozen=True)
+class GnssErrorModel:
+    """Noise constants of the correction chains for one GNSS-epoch interval.
+
+    Attributes
+    ----------
+    sd_m : float
+        Steady-state 1-sigma of a correction [m] (floored at 1 mm).
+    phi : float
+        Transition factor exp(-T / tau) over the GNSS-epoch interval T.
+    step_sd_m : float
+        1-sigma of a chain link's process noise sd sqrt(1 - phi^2) [m] (floored at 1 um).
+    white_noise : gtsam noise model
+        The pseudorange factors' 1-sigma [m].
+    """
+
+    sd_m: float
+    phi: float
+    step_sd_m: float
+    white_noise: object
+
+
+def gnss_error_model(total_sd_m: float, error_sd_m: float, tau_s: float, white_sd_m: float,
+                     epoch_dt_s: float) -> GnssErrorModel:
+    """The chains' constants: ``error_sd_m`` [m] (0: sqrt(total_sd_m^2 - white_sd_m^2), the
+    dataset's total pseudorange 1-sigma split, floored at 1 mm), ``tau_s`` [s] (inf: a random
+    constant), ``white_sd_m`` [m], GNSS-epoch interval ``epoch_dt_s`` [s]."""
+    if error_sd_m <= 0.0:
+        error_sd_m = math.sqrt(max(total_sd_m**2 - white_sd_m**2, 0.0))
+    sd = max(error_sd_m, 1e-3)
+    phi = 0.0 if epoch_dt_s / tau_s > 700.0 else math.exp(-epoch_dt_s / tau_s)
+    return GnssErrorModel(
+        sd_m=sd, phi=phi, step_sd_m=max(sd * math.sqrt(1.0 - phi * phi), 1e-6),
+        white_noise=gtsam.noiseModel.Isotropic.Sigma(1, max(white_sd_m, 1e-3)))
+
+
+def pseudorange_factor(pose_key: int, clock_key: int, sat: int, k: int, meas_m: float,
+                       r_sat_e_m, lever_b_m, ecef_T_nav: gtsam.Pose3, em: GnssErrorModel):
+    """``DifferentialPseudorangeFactorArm`` on x, c (receiver clock [s]) and g(sat, k):
+    residual |r_sat - (ecef_T_nav * x) * lever| + c dt_u - g - meas [m]."""
+    return gtsam.DifferentialPseudorangeFactorArm(pose_key, clock_key, K.gnss_error_key(sat, k),
+                                                  meas_m, r_sat_e_m, lever_b_m, ecef_T_nav,
+                                                  0.0, em.white_noise)
+
+
+def chain_start_prior(sat: int, k: int, em: GnssErrorModel):
+    """g(sat, k) ~ N(0, sd_m^2): a chain's first variable."""
+    return gtsam.PriorFactorDouble(K.gnss_error_key(sat, k), 0.0,
+                                   gtsam.noiseModel.Isotropic.Sigma(1, em.sd_m))
+
+
+def chain_link(sat: int, k_prev: int, k: int, em: GnssErrorModel, lin: gtsam.Values):
+    """g(sat, k) - phi g(sat, k_prev) ~ N(0, step_sd_m^2), held around ``lin`` (linear)."""
+    return model.linear_clock_factor([K.gnss_error_key(sat, k_prev), K.gnss_error_key(sat, k)],
+                                     [-em.phi, 1.0], em.step_sd_m, lin)
