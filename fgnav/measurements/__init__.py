@@ -7,6 +7,7 @@ estimator, simulator or solver lives in this layer.
 from fgnav.measurements.contract import (
     FORMAT_VERSION,
     MEASUREMENT_ARRAYS,
+    OPTIONAL_TRUTH_ARRAYS,
     SPEC_FIELDS,
     TRUTH_ARRAYS,
     SensorSpec,
@@ -18,6 +19,7 @@ from fgnav.measurements.npzfile import convert_v1, load_dataset, npz_path, save_
 __all__ = [
     "FORMAT_VERSION",
     "MEASUREMENT_ARRAYS",
+    "OPTIONAL_TRUTH_ARRAYS",
     "SPEC_FIELDS",
     "TRUTH_ARRAYS",
     "Dataset",

@@ -20,7 +20,12 @@ from dataclasses import fields
 import numpy as np
 
 from fgnav.errors import DataError
-from fgnav.measurements.contract import MEASUREMENT_ARRAYS, TRUTH_ARRAYS, SensorSpec
+from fgnav.measurements.contract import (
+    MEASUREMENT_ARRAYS,
+    OPTIONAL_TRUTH_ARRAYS,
+    TRUTH_ARRAYS,
+    SensorSpec,
+)
 
 __all__ = ["check_dataset", "check_shapes", "check_provenance"]
 
@@ -161,7 +166,9 @@ def check_dataset(ds) -> None:
 
     if ds.truth is not None:
         t_arrays = ds.truth.arrays()
-        check_shapes(t_arrays, TRUTH_ARRAYS, dict(sizes))
+        required = {n: v for n, v in TRUTH_ARRAYS.items()
+                    if n in t_arrays or n not in OPTIONAL_TRUTH_ARRAYS}
+        check_shapes(t_arrays, required, dict(sizes))
         for name, a in t_arrays.items():
             _dtype(name, a, np.bool_ if name == "truth_uwb_nlos" else np.float64)
 

@@ -13,8 +13,8 @@ import numpy as np
 
 from fgnav.scenario import Scenario
 
-__all__ = ["MEASUREMENT_ARRAYS", "SPEC_FIELDS", "TRUTH_ARRAYS", "FORMAT_VERSION", "SensorSpec",
-           "Truth"]
+__all__ = ["MEASUREMENT_ARRAYS", "SPEC_FIELDS", "TRUTH_ARRAYS", "OPTIONAL_TRUTH_ARRAYS",
+           "FORMAT_VERSION", "SensorSpec", "Truth"]
 
 FORMAT_VERSION = 2
 """Version of the ``.npz`` layout written by :func:`fgnav.measurements.save_dataset`."""
@@ -54,8 +54,9 @@ SPEC_FIELDS: dict[str, str] = {
     "imu_gyro_markov_tau_s": "gyro Gauss-Markov correlation time [s]",
     "imu_accel_markov_sd_mps2": "accelerometer Gauss-Markov bias, steady-state 1-sigma [m/s^2]",
     "imu_accel_markov_tau_s": "accelerometer Gauss-Markov correlation time [s]",
-    "gnss_pr_sd_m": "pseudorange noise 1-sigma [m]",
-    "gnss_prr_sd_mps": "pseudorange-rate noise 1-sigma [m/s]",
+    "gnss_pr_sd_m": "pseudorange error 1-sigma [m] (with correlated errors: their total,"
+                    " RMS over the tracked measurements)",
+    "gnss_prr_sd_mps": "pseudorange-rate error 1-sigma [m/s] (same convention)",
     "clock_bias_rpsd": "receiver clock-bias random-walk root PSD [s/sqrt(s)]",
     "clock_drift_rpsd": "receiver clock-drift random-walk root PSD [(s/s)/sqrt(s)]",
     "uwb_range_sd_m": "UWB LOS range noise 1-sigma [m]",
@@ -83,8 +84,13 @@ TRUTH_ARRAYS: dict[str, tuple[str, str]] = {
     "truth_uwb_nlos_error_m": ("W,M", "NLOS part of the range error [m] (0 where LOS)"),
     "truth_uwb_nlos": ("W,M", "true NLOS mask (bool); only the 'oracle' handling reads it"),
     "truth_uwb_clock_drift_ratio": ("W", "true SDS-TWR clock-drift ratio k of each link [-]"),
+    "truth_gnss_pr_error_m": ("U,E,S", "pseudorange error [m]: gnss_pr_m minus the true range"
+                              " and receiver clock term; NaN where not tracked (optional)"),
 }
 """The truth arrays of a dataset (every name starts with ``truth_``): name -> (shape, doc)."""
+
+OPTIONAL_TRUTH_ARRAYS = ("truth_gnss_pr_error_m",)
+"""Truth arrays a dataset with truth may lack (files written before they existed)."""
 
 
 @dataclass(frozen=True)
@@ -166,7 +172,10 @@ class Truth:
     uwb_nlos_error_m: np.ndarray
     uwb_nlos: np.ndarray
     uwb_clock_drift_ratio: np.ndarray
+    gnss_pr_error_m: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """``{"truth_<field>": array}`` for the ``.npz`` file."""
-        return {f"truth_{f.name}": getattr(self, f.name) for f in fields(self)}
+        """``{"truth_<field>": array}`` for the ``.npz`` file (optional fields that are None
+        left out)."""
+        return {f"truth_{f.name}": getattr(self, f.name) for f in fields(self)
+                if getattr(self, f.name) is not None}

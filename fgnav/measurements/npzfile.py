@@ -25,6 +25,7 @@ from fgnav.errors import ConfigError, DataError
 from fgnav.measurements.contract import (
     FORMAT_VERSION,
     MEASUREMENT_ARRAYS,
+    OPTIONAL_TRUTH_ARRAYS,
     TRUTH_ARRAYS,
     SensorSpec,
     Truth,
@@ -169,11 +170,11 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
     truth = None
     present = [n for n in TRUTH_ARRAYS if n in data]
     if present:
-        absent = [n for n in TRUTH_ARRAYS if n not in data]
+        absent = [n for n in TRUTH_ARRAYS if n not in data and n not in OPTIONAL_TRUTH_ARRAYS]
         if absent:
             raise DataError(f"dataset '{path}' has some truth arrays but not '{absent[0]}'"
                             " (truth is all or nothing)")
-        truth = Truth(**{n.removeprefix("truth_"): data.pop(n) for n in TRUTH_ARRAYS})
+        truth = Truth(**{n.removeprefix("truth_"): data.pop(n) for n in present})
     if data:
         raise DataError(f"dataset '{path}' holds unknown array '{sorted(data)[0]}'")
     try:

@@ -106,6 +106,7 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
     clk_b, clk_d = sensors.clock_states(g, U, E, 1.0 / g.rate_hz, rng_gnss)
     pr = np.full((U, E, S), np.nan)
     prr = np.full((U, E, S), np.nan)
+    pr_err = np.full((U, E, S), np.nan)
     outage = (t_gnss >= g.outage_start_s) & (t_gnss < g.outage_start_s + g.outage_duration_s)
     realistic = g.error_model == "realistic"
     if realistic:  # a 6th child of the seed: the five streams above stay as they are
@@ -136,6 +137,7 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
         pr_u = rng_m + C_M_PER_S * clk_b[u][:, None] + n_pr
         prr_u = rate + C_M_PER_S * clk_d[u][:, None] + n_prr
         pr[u][vis] = pr_u[vis]
+        pr_err[u][vis] = n_pr[vis]
         prr[u][vis] = prr_u[vis]
 
     say("UWB")
@@ -182,6 +184,7 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
         uwb_nlos_error_m=nlos_err,
         uwb_nlos=nlos,
         uwb_clock_drift_ratio=k_drift,
+        gnss_pr_error_m=pr_err,
     )
     return Dataset(
         t_imu_s=t_imu,

@@ -4,9 +4,13 @@ times, the common part's commonality, the rate errors, and the dataset's noise d
 import numpy as np
 import pytest
 
-from fgnav.constants import DEG
-from fgnav.scenario import GnssConfig, ScenarioError, scenario_from_dict
+from fgnav.constants import C_M_PER_S, DEG
+from fgnav.errors import DataError
+from fgnav.measurements import load_dataset, save_dataset
+from fgnav.scenario import GnssConfig, ScenarioError, load_scenario, scenario_from_dict
 from fgnav.sim import gnss_errors as ge
+from fgnav.sim.sensors import elevations
+from fgnav.sim.simulate import simulate
 
 
 def _lag1_tau_s(x: np.ndarray, dt_s: float) -> float:
@@ -116,3 +120,69 @@ def test_error_model_key_is_validated():
         scenario_from_dict({"gnss": {"error_model": "coloured"}})
     with pytest.raises(ScenarioError, match="gnss.multipath_tau_s"):
         scenario_from_dict({"gnss": {"error_model": "realistic", "multipath_tau_s": 0.0}})
+
+
+# ---- in the simulator and the dataset -----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def small_datasets():
+    """White and realistic 30 s runs of a host and two wingmen, same seed."""
+    over = ["swarm.wingmen=2", "uwb.nlos_links=0"]
+    white = simulate(load_scenario("quick", over, duration_s=30.0))
+    real = simulate(load_scenario("quick", over + ["gnss.error_model=realistic"],
+                                  duration_s=30.0))
+    return white, real
+
+
+def _measured_error(ds):
+    t = ds.truth
+    r = t.ecef_m[:, ds.gnss_imu_index]
+    rho = np.linalg.norm(ds.gnss_sat_ecef_m[None] - r[:, :, None], axis=-1)
+    return ds.gnss_pr_m - rho - C_M_PER_S * t.clock_bias_s[..., None]
+
+
+def test_truth_records_the_pseudorange_error(small_datasets):
+    for ds in small_datasets:
+        e = ds.truth.gnss_pr_error_m
+        np.testing.assert_array_equal(np.isfinite(e), np.isfinite(ds.gnss_pr_m))
+        np.testing.assert_allclose(e, _measured_error(ds), atol=1e-6)  # 1 um
+
+
+def test_realistic_keeps_the_other_streams_and_describes_its_total_sd(small_datasets):
+    white, real = small_datasets
+    # only the pseudorange (rate) errors change: trajectory, IMU, clocks, UWB are the same draws
+    np.testing.assert_array_equal(white.imu_gyro_radps, real.imu_gyro_radps)
+    np.testing.assert_array_equal(white.truth.clock_bias_s, real.truth.clock_bias_s)
+    np.testing.assert_array_equal(white.uwb_range_m, real.uwb_range_m)
+    assert white.spec.gnss_pr_sd_m == 3.0  # the white model's key
+    el = []
+    for u in range(real.n_uavs):
+        r = real.truth.ecef_m[u, real.gnss_imu_index]
+        el.append(elevations(real.gnss_sat_ecef_m, r)[np.isfinite(real.gnss_pr_m[u])])
+    sd, sd_rate = ge.spec_sd(GnssConfig(), np.concatenate(el), 1.0)
+    assert real.spec.gnss_pr_sd_m == pytest.approx(sd, rel=1e-12)
+    assert real.spec.gnss_prr_sd_mps == pytest.approx(sd_rate, rel=1e-12)
+    # the common part: the host's and a wingman's errors of the same satellite move together
+    e = real.truth.gnss_pr_error_m
+    both = np.isfinite(e[0]) & np.isfinite(e[1])
+    assert both.sum() > 30
+    d = e[0][both] - e[1][both]
+    assert np.std(d) < 0.5 * np.sqrt(np.mean(e[0][both] ** 2))
+
+
+def test_dataset_without_the_optional_truth_array_loads(small_datasets, tmp_path):
+    _, real = small_datasets
+    p = save_dataset(real, tmp_path / "r.npz")
+    back = load_dataset(p)
+    np.testing.assert_array_equal(back.truth.gnss_pr_error_m, real.truth.gnss_pr_error_m)
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files if k != "truth_gnss_pr_error_m"}
+    old = tmp_path / "old.npz"
+    np.savez(old, **arrays)
+    ds = load_dataset(old)
+    assert ds.truth is not None and ds.truth.gnss_pr_error_m is None
+    arrays.pop("truth_range_m")
+    np.savez(old, **arrays)
+    with pytest.raises(DataError, match="all or nothing"):
+        load_dataset(old)
