@@ -7,7 +7,6 @@ import gtsam
 import numpy as np
 import pytest
 
-from fgnav.constants import C_M_PER_S
 from fgnav.graph import factors_gnss_error as FGE
 from fgnav.graph import keys as K
 from fgnav.graph.config import GraphConfig
