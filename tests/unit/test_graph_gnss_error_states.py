@@ -93,3 +93,30 @@ def test_default_graph_has_no_error_states(biased_ds):
     _, backend = _host_run(ds, GraphConfig(covariance=False))
     keys = backend.solver.calculateEstimate().keys()
     assert not any(chr(gtsam.LabeledSymbol(k).chr()) == "g" for k in keys)
+
+
+def test_swarm_graph_shares_one_correction_per_satellite(biased_ds):
+    ds, bias = biased_ds
+    cfg = GraphConfig(gnss_error_states=True, gnss_error_sd_m=5.0, gnss_error_tau_s=np.inf,
+                      gnss_white_sd_m=0.01, covariance=False)
+    box = []
+
+    def keep(backend):
+        box.append(backend)
+        return backend
+
+    run = run_graph(ds, cfg, "swarm", ranges=ds.uwb_range_m, wrap_backend=keep)
+    est = box[0].solver.calculateEstimate()
+    k_last = ds.t_gnss_s.size - 1
+    g_keys = [k for k in est.keys() if chr(gtsam.LabeledSymbol(k).chr()) == "g"
+              and gtsam.LabeledSymbol(k).index() == k_last]
+    tracked = np.isfinite(ds.gnss_pr_m[:, k_last]).any(axis=0)
+    assert len(g_keys) == int(tracked.sum())  # one per satellite, not one per UAV
+    both = np.flatnonzero(np.isfinite(ds.gnss_pr_m[:, k_last]).all(axis=0))
+    assert both.size >= 4  # satellites host and wingman both track
+    g = np.array([est.atDouble(K.gnss_error_key(int(s), k_last)) for s in both])
+    b = bias[both]
+    np.testing.assert_allclose(-(g - g.mean()), b - b.mean(), atol=0.05)  # 5 cm
+    for sol, u in zip(run.causal, range(ds.n_uavs), strict=True):
+        kf = np.searchsorted(ds.t_imu_s, sol.t)
+        assert np.max(np.linalg.norm(sol.ecef - ds.truth.ecef_m[u, kf], axis=-1)[5:]) < 0.1
