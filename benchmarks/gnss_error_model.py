@@ -93,11 +93,12 @@ def model_residuals(elev: np.ndarray, draws: int, seed: int) -> np.ndarray:
     return out
 
 
-def rms_by_bin(res: np.ndarray, elev: np.ndarray) -> np.ndarray:
-    """RMS [m] of the finite residuals in each elevation bin (NaN for an empty bin)."""
+def rms_by_bin(res: np.ndarray, elev: np.ndarray, bins) -> np.ndarray:
+    """RMS [m] of the finite residuals in each elevation bin ``(lo, hi)`` [deg] (NaN for an
+    empty bin)."""
     e = elev / DEG
     out = []
-    for lo, hi in zip(BINS_DEG[:-1], BINS_DEG[1:], strict=True):
+    for lo, hi in bins:
         m = np.isfinite(res) & (e >= lo) & (e < hi)
         out.append(np.sqrt(np.mean(res[m] ** 2)) if m.any() else np.nan)
     return np.array(out)
@@ -125,20 +126,23 @@ def main(argv=None) -> int:
     marker, spp_res, elev = real_residuals()
     sim = model_residuals(elev, a.draws, a.seed)
     all_lags = np.arange(1, elev.shape[0])
+    count = {(lo, hi): int(np.sum(np.isfinite(marker) & (elev / DEG >= lo) & (elev / DEG < hi)))
+             for lo, hi in zip(BINS_DEG[:-1], BINS_DEG[1:], strict=True)}
+    used = [b for b, n in count.items() if n > 0]  # bins without a real sample are left out
     rows = {
-        "Septentrio, at the marker": (rms_by_bin(marker, elev), autocorrelation(marker, LAGS),
+        "Septentrio, at the marker": (rms_by_bin(marker, elev, used),
+                                      autocorrelation(marker, LAGS),
                                       autocorrelation(marker, all_lags)),
-        "Septentrio, SPP residual": (rms_by_bin(spp_res, elev), autocorrelation(spp_res, LAGS),
+        "Septentrio, SPP residual": (rms_by_bin(spp_res, elev, used),
+                                     autocorrelation(spp_res, LAGS),
                                      autocorrelation(spp_res, all_lags)),
     }
-    sim_rms = np.array([rms_by_bin(x, elev) for x in sim])
+    sim_rms = np.array([rms_by_bin(x, elev, used) for x in sim])
     sim_ac = np.array([autocorrelation(x, LAGS) for x in sim])
     sim_ac_all = np.array([autocorrelation(x, all_lags) for x in sim])
-    n_bin = [int(np.sum(np.isfinite(marker) & (elev / DEG >= lo) & (elev / DEG < hi)))
-             for lo, hi in zip(BINS_DEG[:-1], BINS_DEG[1:], strict=True)]
-    bins = [f"{lo:g}-{hi:g}" for lo, hi in zip(BINS_DEG[:-1], BINS_DEG[1:], strict=True)]
+    bins = [f"{lo:g}-{hi:g}" for lo, hi in used]
     print(f"{marker.shape[1]} GPS satellites, {marker.shape[0]} epochs; samples per bin:"
-          f" {dict(zip(bins, n_bin, strict=True))}")
+          f" { {f'{lo:g}-{hi:g}': n for (lo, hi), n in count.items()} }")
     print("| residual | " + " | ".join(f"RMS {b} deg (m)" for b in bins) + " | "
           + " | ".join(f"ACF {lag} s" for lag in LAGS) + " |")
     print("|---" * (1 + len(bins) + len(LAGS)) + "|")
@@ -154,7 +158,7 @@ def main(argv=None) -> int:
           + " | " + " | ".join(band(sim_ac)) + " |")
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    mid = 0.5 * (np.array(BINS_DEG[:-1]) + np.array(BINS_DEG[1:]))
+    mid = np.array([0.5 * (lo + hi) for lo, hi in used])
     q = np.nanpercentile(sim_rms, [10, 50, 90], axis=0)
     ax1.fill_between(mid, q[0], q[2], color="C0", alpha=0.25, label="model, 10-90 %")
     ax1.plot(mid, q[1], "C0-", label="model, median")
