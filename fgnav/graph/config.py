@@ -64,7 +64,8 @@ class GraphConfig(GraphSection):
     (c(k-1), c(k)) with :func:`.model.doppler_sigma_mps`. ``imu_bias_model = "random-walk"``:
     ``CombinedImuFactor``; ``"gauss-markov"``: ``ImuFactor`` and a linear transition factor per
     keyframe with the accelerometer bias' exact first-order Gauss-Markov model
-    (:func:`.model.bias_transition`).
+    (:func:`.model.bias_transition`). ``gnss_error_states``: per-satellite pseudorange
+    corrections shared by the graph's UAVs, Gauss-Markov chains (:mod:`.factors_gnss_error`).
     """
 
     solver: str = "isam2"
