@@ -250,7 +250,9 @@ class KeyframeBuilder:
     def _gnss_error_variables(self, k, add, vals) -> list[tuple[int, int]]:
         """Insert the corrections g(s, k) of the satellites any UAV tracks at keyframe ``k``
         (initial guess: phi times the previous estimate, or 0), add the start prior of each new
-        chain; return ``(satellite, previous keyframe)`` of the chains that continue."""
+        chain; return ``(satellite, previous keyframe)`` of the chains that continue: tracked
+        at the previous GNSS keyframe, and that keyframe still within the back-end's reach
+        (``max_gap_kf``)."""
         e = self.layout.kf_gnss[k]
         if self.gnss_err is None or e is None:
             return []
@@ -258,7 +260,8 @@ class KeyframeBuilder:
         links = []
         for s in np.flatnonzero(tracked).tolist():
             k_prev = self.gnss_err_last.get(s)
-            if k_prev is not None and k - k_prev == self.gnss_step:
+            if (k_prev is not None and k - k_prev == self.gnss_step
+                    and self.gnss_step <= self.max_gap_kf):  # the previous one still solved
                 guess = self.gnss_err.phi * self.gnss_err_est.get(s, 0.0)
                 links.append((s, k_prev))
             else:
