@@ -14,7 +14,7 @@ from scipy.signal import lfilter
 from fgnav import geodesy
 from fgnav.constants import C_M_PER_S, GPS_INCLINATION_RAD, GPS_ORBIT_RADIUS_M, OMEGA_IE_RAD_PER_S
 from fgnav.constants import WGS84_GM_M3_PER_S2 as GM
-from fgnav.scenario import GnssConfig, ImuConfig, UwbConfig
+from fgnav.scenario import GnssConfig, ImuConfig, ScenarioError, UwbConfig
 
 __all__ = [
     "gauss_markov",
@@ -221,8 +221,6 @@ def select_visible(elev_rad, n_visible: int, mask_rad: float, key: str, los=None
         while len(current) < n_visible:
             cand = [s for s in np.argsort(-elev_rad[e]) if up[s] and s not in current]
             if not cand:
-                from fgnav.scenario import ScenarioError
-
                 raise ScenarioError(
                     key,
                     f"{n_visible} satellites requested but only {len(current)} are"

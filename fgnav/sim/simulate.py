@@ -9,7 +9,7 @@ import numpy as np
 from fgnav import geodesy, ins
 from fgnav.constants import C_M_PER_S, DEG
 from fgnav.measurements import Dataset, SensorSpec, Truth
-from fgnav.rotations import dcm_to_quat_wxyz, exp_so3
+from fgnav.rotations import dcm_to_quat_wxyz, exp_so3, quat_wxyz_to_dcm
 from fgnav.scenario import Scenario
 from fgnav.sim import gnss_errors, sensors
 from fgnav.sim.trajectory import make_swarm_path, truth_from_tangent
@@ -159,8 +159,6 @@ def simulate(scenario: Scenario, seed: int | None = None, *, progress=None) -> D
     init_lla = geodesy.ecef_to_lla(truth_ecef[:, 0] + np.einsum("uij,uj->ui", R_en0, d_pos_n))
     init_vel = truth_vel[:, 0] + rng_init.standard_normal((U, 3)) * ini.vel_sd_mps
     phi = rng_init.standard_normal((U, 3)) * np.asarray(ini.att_sd_rad)
-    from fgnav.rotations import quat_wxyz_to_dcm
-
     C0 = quat_wxyz_to_dcm(truth_quat[:, 0])
     # Attitude error phi (ENU tilt): C_nb_est = exp(-[phi x]) C_nb_true (fgnav.ekf convention).
     init_quat = dcm_to_quat_wxyz(exp_so3(-phi) @ C0)
