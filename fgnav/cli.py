@@ -12,11 +12,13 @@ import sys
 import time
 from pathlib import Path
 
+from fgnav.apps.realdata import run_realdata
 from fgnav.bench import bench_to_file, format_summary
 from fgnav.config import EstimatorConfig
 from fgnav.errors import ConfigError, FgnavError
 from fgnav.experiment import check_warmup, describe_dataset, run
 from fgnav.measurements import load_dataset, save_dataset
+from fgnav.measurements.librsf import is_librsf_text
 from fgnav.pipelines import catalogue, resolve_names
 from fgnav.scenario import load_scenario, parse_override
 from fgnav.sim import simulate
@@ -78,6 +80,13 @@ def cmd_run(args) -> int:
         return 0
     tty = sys.stderr.isatty() and not args.quiet
     say = _stderr_progress(tty)
+    if args.dataset is not None and is_librsf_text(args.dataset):
+        report = run_realdata(args.dataset, args.truth, args.pipelines,
+                              args.out or Path("results/realdata"), args.figures, say)
+        print(f"wrote {args.out or 'results/realdata'}/ (report.json, report.md)")
+        return report["status"]
+    if args.truth is not None:
+        raise ConfigError("truth", "--truth scores a libRSF text dataset; an .npz holds its own")
     if args.dataset is not None:
         if args.scenario:
             raise ConfigError("dataset", "--dataset takes the data from the file; drop SCENARIO")
@@ -164,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="comma-separated pipeline names (estimator:nlos), 'all', or 'list' to show them",
     )
+    pr.add_argument("--truth", type=Path, default=None,
+                    help="ground-truth file of a libRSF text --dataset (scoring only)")
     pr.add_argument("--out", type=Path, default=None, help="run folder (default results/...)")
     pr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pr.add_argument(
