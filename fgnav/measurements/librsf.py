@@ -222,8 +222,8 @@ def _read(path: str | Path, allowed: tuple[str, ...]) -> dict[str, tuple[np.ndar
         bad = np.flatnonzero(dt <= 0 if strict else dt < 0)
         if bad.size:
             i = int(bad[0]) + 1
-            raise DataError(f"{path}:{ln[i]}: {tag}: time {arr[i, 0]!r} s does not follow "
-                            f"{arr[i - 1, 0]!r} s (line {ln[i - 1]}); times must "
+            raise DataError(f"{path}:{ln[i]}: {tag}: time {float(arr[i, 0])} s does not follow "
+                            f"{float(arr[i - 1, 0])} s (line {ln[i - 1]}); times must "
                             + ("increase" if strict else "not decrease"))
         out[tag] = (arr, ln)
     return out

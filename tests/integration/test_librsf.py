@@ -1,0 +1,72 @@
+"""The libRSF reference datasets end to end through ``fgnav run --dataset ... --truth ...``.
+
+The pinned numbers were measured on these files; the pipelines are deterministic (no random
+draw), so the tolerances only cover floating-point differences between BLAS builds
+(1 mm indoors, 5 cm on the 1.7 km Berlin track), not run-to-run noise.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fgnav.cli import main
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "librsf"
+LAB = DATA / "indoor_uwb_labyrinth"
+BERLIN = DATA / "smartloc_berlin_potsdamer_platz"
+
+
+def _run(tmp_path, folder, stem, pipelines):
+    out = tmp_path / "run"
+    rc = main(["run", "--dataset", str(folder / f"{stem}_Input.txt"), "--truth",
+               str(folder / f"{stem}_GT.txt"), "--pipelines", pipelines, "--out", str(out)])
+    assert rc == 0
+    rep = json.loads((out / "report.json").read_text())
+    return out, {p["name"]: p for p in rep["pipelines"]}
+
+
+def test_labyrinth_best_rows(tmp_path):
+    out, rows = _run(tmp_path, LAB, "Indoor_UWB",
+                     "trilat:none,trilat:rwgh,batch:none,batch:atukey,batchcal:dcs,"
+                     "isam2:detect")
+    want = {"trilat:none": 0.2095, "trilat:rwgh": 0.2327, "batch:none": 0.0936,
+            "batch:atukey": 0.0750, "batchcal:dcs": 0.0255}
+    for name, rmse in want.items():
+        assert rows[name]["rmse_2d_m"] == pytest.approx(rmse, abs=1e-3), name  # 1 mm
+        assert rows[name]["coverage"] >= 0.99
+    assert rows["batch:atukey"]["rmse_2d_m"] <= 0.085  # target: best robust graph
+    assert rows["batchcal:dcs"]["rmse_2d_m"] <= 0.065  # target: with bias and scale
+    det = rows["isam2:detect"]["detector"]
+    assert det["n_nlos"] == 11 and det["n_flagged"] == 32
+    assert det["recall"] == pytest.approx(7 / 11)
+    pos = np.loadtxt(out / "positions_batchcal_dcs_smoothed.csv", delimiter=",", skiprows=1)
+    assert pos.shape == (233, 3)
+    assert (out / "track.png").exists() and (out / "weights.png").exists()
+
+
+def test_bad_truth_dimension_exits_2(tmp_path, capsys):
+    rc = main(["run", "--dataset", str(LAB / "Indoor_UWB_Input.txt"), "--truth",
+               str(BERLIN / "Berlin_Potsdamer_Platz_GT.txt"), "--out", str(tmp_path)])
+    assert rc == 2
+    assert "3-D truth for a 2-D ranging dataset" in capsys.readouterr().err
+
+
+def test_unknown_pipeline_exits_2(tmp_path, capsys):
+    rc = main(["run", "--dataset", str(LAB / "Indoor_UWB_Input.txt"), "--pipelines",
+               "batch:gnc", "--out", str(tmp_path)])
+    assert rc == 2
+    assert "unknown for this dataset: batch:gnc" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_berlin_best_rows(tmp_path):
+    _, rows = _run(tmp_path, BERLIN, "Berlin_Potsdamer_Platz",
+                   "spp:none,batch:none,batch:mixture")
+    assert rows["spp:none"]["rmse_2d_m"] == pytest.approx(34.57, abs=0.05)  # 5 cm
+    assert rows["batch:none"]["rmse_2d_m"] == pytest.approx(BERLIN_NONE, abs=0.05)
+    mix = rows["batch:mixture"]
+    assert mix["rmse_2d_m"] == pytest.approx(BERLIN_MIX, abs=0.05)
+    assert mix["rmse_2d_m"] <= 7.5 and mix["max_2d_m"] <= 15.0  # targets
+    assert all(r["coverage"] >= 0.95 for r in rows.values())
