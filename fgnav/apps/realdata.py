@@ -8,7 +8,9 @@ Pipelines (``estimator:nlos``; ``none`` = Gaussian):
 
 * GNSS (pseudoranges + 3-D odometry): ``spp:none`` (per-epoch weighted least squares),
   ``batch:<h>`` (smoothed, :func:`fgnav.graph.urban_solve.solve_batch`) and ``window:<h>``
-  (causal fixed-lag, :func:`fgnav.graph.urban_solve.solve_causal`);
+  (causal: fixed-lag smoother :func:`fgnav.graph.urban_solve.solve_causal` for the kernels,
+  the re-solved sliding window :func:`fgnav.graph.urban_window.solve_window_mixture` for the
+  mixture);
 * 2-D ranging + wheel odometry: ``trilat:none|rwgh|irwgh`` (per epoch, the latest range of
   each anchor, :mod:`fgnav.nlos.trilateration2d`), ``batch:<h>`` / ``batchcal:<h>`` (smoothed,
   without / with per-anchor range bias and scale), ``isam2:<h>`` / ``isam2cal:<h>`` (causal),
@@ -38,6 +40,7 @@ from fgnav.errors import ConfigError, DataError
 from fgnav.graph import indoor, urban_solve
 from fgnav.graph.indoor import indoor_problem, initial_pose
 from fgnav.graph.urban import urban_problem
+from fgnav.graph.urban_window import solve_window_mixture
 from fgnav.measurements.librsf import LibrsfInput, LibrsfTruth, load_librsf, load_librsf_truth
 from fgnav.nlos.detect import NlosDetector
 from fgnav.nlos.trilateration2d import improved_rwgh_2d, rwgh_2d, trilaterate_2d
@@ -47,7 +50,7 @@ __all__ = ["GNSS_PIPELINES", "UWB2D_PIPELINES", "run_realdata", "RealdataRow", "
 GNSS_PIPELINES = ("spp:none", "batch:none", "batch:huber", "batch:cauchy", "batch:dcs",
                   "batch:acauchy", "batch:atukey", "batch:gnc", "batch:mixture",
                   "window:none", "window:cauchy", "window:dcs", "window:acauchy",
-                  "window:mixture")
+                  "window:atukey", "window:mixture")
 UWB2D_PIPELINES = ("trilat:none", "trilat:rwgh", "trilat:irwgh", "batch:none", "batch:huber",
                    "batch:cauchy", "batch:dcs", "batch:acauchy", "batch:atukey",
                    "batch:mixture", "batchcal:none", "batchcal:cauchy", "batchcal:dcs",
@@ -100,8 +103,12 @@ def _gnss_rows(inp: LibrsfInput, names, say) -> tuple[list[RealdataRow], dict]:
             rows.append(RealdataRow(name, "epoch", pb.t_s, pb.spp_ecef_m,
                                     time.perf_counter() - t0))
             continue
-        sol = (urban_solve.solve_batch(pb, h) if est == "batch"
-               else urban_solve.solve_causal(pb, h))
+        if est == "batch":
+            sol = urban_solve.solve_batch(pb, h)
+        elif h == "mixture":
+            sol = solve_window_mixture(pb)
+        else:
+            sol = urban_solve.solve_causal(pb, h)
         rows.append(RealdataRow(name, "smoothed" if est == "batch" else "causal", sol.t_s,
                                 sol.pos_ecef_m, sol.runtime_s, sol.weight, sol.info))
     meas = {"t_s": pb.t_s[pb.epoch], "cn0_dbhz": pb.cn0_dbhz}

@@ -234,7 +234,7 @@ def _batch_mixture(pb, base, vals, iterations):
 
 
 def solve_causal(pb: UrbanProblem, handling: str = "none", *, clock: ClockModel = TCXO,
-                 lag_s: float = 30.0, align_until_m: float = 50.0) -> UrbanSolution:
+                 lag_s: float = 60.0, align_until_m: float = 50.0) -> UrbanSolution:
     """Causal fixed-lag smoother (gtsam ``BatchFixedLagSmoother``: Levenberg-Marquardt over
     the last ``lag_s`` seconds, older states marginalised), one update per epoch; the position
     of epoch k is x(k) right after its update (module docstring).
@@ -310,8 +310,8 @@ def solve_causal(pb: UrbanProblem, handling: str = "none", *, clock: ClockModel 
             g.add(isb_factor(k, lin))
         rows = pb.rows(k)
         if handling == "mixture":
-            z = pseudorange_residuals(pb, lin, rows) / pb.sigma_m[rows]
-            w, m = mix.factor_terms(z, cls[rows])
+            z_pred = pseudorange_residuals(pb, lin, rows) / pb.sigma_m[rows]
+            w, m = mix.factor_terms(z_pred, cls[rows])
             for j, i in enumerate(rows):
                 sd = pb.sigma_m[i] / math.sqrt(w[j])
                 g.add(pseudorange_factor(pb, int(i), gtsam.noiseModel.Isotropic.Sigma(1, sd),
@@ -331,9 +331,8 @@ def solve_causal(pb: UrbanProblem, handling: str = "none", *, clock: ClockModel 
         pos[k] = pb.frame.to_e(p)
         r = pseudorange_residuals(pb, est, rows)
         if handling == "mixture":
-            z = r / pb.sigma_m[rows]
-            weight[rows] = mix.responsibilities(z, cls[rows])[:, 0]
-            buf.append((float(pb.t_s[k]), z, cls[rows]))
+            weight[rows] = mix.responsibilities(r / pb.sigma_m[rows], cls[rows])[:, 0]
+            buf.append((float(pb.t_s[k]), z_pred, cls[rows]))
             while buf[0][0] < pb.t_s[k] - lag_s:
                 buf.pop(0)
             mix = fit_mixture(np.concatenate([b_[1] for b_ in buf]), mix,
