@@ -29,10 +29,9 @@ def _run(tmp_path, folder, stem, pipelines):
 
 def test_labyrinth_best_rows(tmp_path):
     out, rows = _run(tmp_path, LAB, "Indoor_UWB",
-                     "trilat:none,trilat:rwgh,batch:none,batch:atukey,batchcal:dcs,"
-                     "isam2:detect")
-    want = {"trilat:none": 0.2095, "trilat:rwgh": 0.2327, "batch:none": 0.0936,
-            "batch:atukey": 0.0750, "batchcal:dcs": 0.0255}
+                     "trilat:none,batch:none,batch:atukey,batchcal:dcs,isam2:detect")
+    want = {"trilat:none": 0.2095, "batch:none": 0.0936, "batch:atukey": 0.0750,
+            "batchcal:dcs": 0.0255}
     for name, rmse in want.items():
         assert rows[name]["rmse_2d_m"] == pytest.approx(rmse, abs=1e-3), name  # 1 mm
         assert rows[name]["coverage"] >= 0.99
@@ -44,6 +43,14 @@ def test_labyrinth_best_rows(tmp_path):
     pos = np.loadtxt(out / "positions_batchcal_dcs_smoothed.csv", delimiter=",", skiprows=1)
     assert pos.shape == (233, 3)
     assert (out / "track.png").exists() and (out / "weights.png").exists()
+
+
+@pytest.mark.slow
+def test_labyrinth_rwgh_and_mixture(tmp_path):
+    _, rows = _run(tmp_path, LAB, "Indoor_UWB", "trilat:rwgh,trilat:irwgh,batch:mixture")
+    assert rows["trilat:rwgh"]["rmse_2d_m"] == pytest.approx(0.2327, abs=1e-3)  # 1 mm
+    assert rows["trilat:irwgh"]["rmse_2d_m"] == pytest.approx(0.2600, abs=1e-3)
+    assert rows["batch:mixture"]["rmse_2d_m"] == pytest.approx(0.0314, abs=1e-3)
 
 
 def test_bad_truth_dimension_exits_2(tmp_path, capsys):
@@ -65,8 +72,8 @@ def test_berlin_best_rows(tmp_path):
     _, rows = _run(tmp_path, BERLIN, "Berlin_Potsdamer_Platz",
                    "spp:none,batch:none,batch:mixture")
     assert rows["spp:none"]["rmse_2d_m"] == pytest.approx(34.57, abs=0.05)  # 5 cm
-    assert rows["batch:none"]["rmse_2d_m"] == pytest.approx(BERLIN_NONE, abs=0.05)
+    assert rows["batch:none"]["rmse_2d_m"] == pytest.approx(18.10, abs=0.05)
     mix = rows["batch:mixture"]
-    assert mix["rmse_2d_m"] == pytest.approx(BERLIN_MIX, abs=0.05)
+    assert mix["rmse_2d_m"] == pytest.approx(4.95, abs=0.05)
     assert mix["rmse_2d_m"] <= 7.5 and mix["max_2d_m"] <= 15.0  # targets
     assert all(r["coverage"] >= 0.95 for r in rows.values())
