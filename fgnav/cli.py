@@ -81,6 +81,9 @@ def cmd_run(args) -> int:
     tty = sys.stderr.isatty() and not args.quiet
     say = _stderr_progress(tty)
     if args.dataset is not None and is_librsf_text(args.dataset):
+        if args.scenario or args.overrides or args.seed is not None or args.duration is not None:
+            raise ConfigError("dataset", "a libRSF file is recorded data: drop SCENARIO, --set,"
+                              " --seed and --duration")
         report = run_realdata(args.dataset, args.truth, args.pipelines,
                               args.out or Path("results/realdata"), args.figures, say)
         print(f"wrote {args.out or 'results/realdata'}/ (report.json, report.md)")

@@ -36,7 +36,7 @@ from fgnav import geodesy
 from fgnav.apps import realdata_plots
 from fgnav.atomic import atomic_write
 from fgnav.config import NlosConfig
-from fgnav.errors import ConfigError, DataError
+from fgnav.errors import ConfigError, DataError, SolverError
 from fgnav.graph import indoor, urban_solve
 from fgnav.graph.indoor import indoor_problem, initial_pose
 from fgnav.graph.urban import urban_problem
@@ -90,27 +90,40 @@ def _resolve(spec: str | None, available: tuple[str, ...]) -> list[str]:
     return names
 
 
+def _each(names, one, say) -> list:
+    """``one(name)`` per pipeline; a :class:`SolverError` becomes a failed row (its message
+    kept), so one failing pipeline does not lose the others."""
+    rows = []
+    for name in names:
+        say(f"{name} ...")
+        try:
+            rows.append(one(name))
+        except SolverError as exc:
+            rows.append(RealdataRow(name, "failed", np.zeros(0), np.zeros((0, 3)), 0.0,
+                                    extra={"error": str(exc)}))
+    return rows
+
+
 def _gnss_rows(inp: LibrsfInput, names, say) -> tuple[list[RealdataRow], dict]:
     if inp.odometry3 is None:
         raise DataError(f"{inp.path}: the GNSS pipelines need odom3 lines")
     pb = urban_problem(inp.pseudoranges, inp.odometry3)
-    rows = []
-    for name in names:
+
+    def one(name):
         est, h = name.split(":")
-        say(f"{name} ...")
         t0 = time.perf_counter()
         if est == "spp":
-            rows.append(RealdataRow(name, "epoch", pb.t_s, pb.spp_ecef_m,
-                                    time.perf_counter() - t0))
-            continue
+            return RealdataRow(name, "epoch", pb.t_s, pb.spp_ecef_m, time.perf_counter() - t0)
         if est == "batch":
             sol = urban_solve.solve_batch(pb, h)
         elif h == "mixture":
             sol = solve_window_mixture(pb)
         else:
             sol = urban_solve.solve_causal(pb, h)
-        rows.append(RealdataRow(name, "smoothed" if est == "batch" else "causal", sol.t_s,
-                                sol.pos_ecef_m, sol.runtime_s, sol.weight, sol.info))
+        return RealdataRow(name, "smoothed" if est == "batch" else "causal", sol.t_s,
+                           sol.pos_ecef_m, sol.runtime_s, sol.weight, sol.info)
+
+    rows = _each(names, one, say)
     meas = {"t_s": pb.t_s[pb.epoch], "cn0_dbhz": pb.cn0_dbhz}
     return rows, meas
 
@@ -144,15 +157,12 @@ def _uwb_rows(inp: LibrsfInput, names, say) -> tuple[list[RealdataRow], dict]:
     if not np.any(ok):
         raise DataError(f"{inp.path}: no epoch has ranges to 3 anchors for a first fix")
     start = initial_pose(pb, np.where(ok[:, None], fixes, np.nan))
-    rows = []
-    for name in names:
+    def one(name):
         est, h = name.split(":")
-        say(f"{name} ...")
         t0 = time.perf_counter()
         if est == "trilat":
             pos = fixes if h == "none" else _trilat(pb, h)
-            rows.append(RealdataRow(name, "epoch", pb.t_s, pos, time.perf_counter() - t0))
-            continue
+            return RealdataRow(name, "epoch", pb.t_s, pos, time.perf_counter() - t0)
         cal = est.endswith("cal")
         extra = {}
         if est.startswith("batch"):
@@ -178,8 +188,10 @@ def _uwb_rows(inp: LibrsfInput, names, say) -> tuple[list[RealdataRow], dict]:
             extra["bias_m"] = dict(zip(pb.anchor_id.tolist(), sol.bias_m.tolist(), strict=True))
             extra["scale"] = dict(zip(pb.anchor_id.tolist(), sol.scale.tolist(), strict=True))
         extra.update(sol.info)
-        rows.append(RealdataRow(name, "smoothed" if est.startswith("batch") else "causal",
-                                sol.t_s, sol.pos_m, sol.runtime_s, sol.weight, extra))
+        return RealdataRow(name, "smoothed" if est.startswith("batch") else "causal",
+                           sol.t_s, sol.pos_m, sol.runtime_s, sol.weight, extra)
+
+    rows = _each(names, one, say)
     meas = {"t_s": pb.t_s, "anchor": pb.anchor, "range_m": pb.range_m,
             "anchor_xy_m": pb.anchor_xy_m}
     return rows, meas
@@ -261,6 +273,8 @@ def _markdown(report: dict) -> str:
             cells += ["-" if r.get(k) is None else f"{r[k]:.{nd}f}" for k in keys]
         lines.append("| " + " | ".join(cells) + " |")
     for r in report["pipelines"]:
+        if r.get("status") == "failed":
+            lines += ["", f"{r['name']} failed: {r['error']}"]
         if "detector" in r:
             d = r["detector"]
             lines += ["", f"Detector ({r['name']}, label: error > {d['label_m']} m): "
@@ -302,11 +316,17 @@ def run_realdata(input_path: str | Path, truth_path: str | Path | None = None,
     names = _resolve(pipelines, GNSS_PIPELINES if gnss else UWB2D_PIPELINES)
     out = Path(out)
     rows, meas = (_gnss_rows if gnss else _uwb_rows)(inp, names, say)
+    ok_rows = [r for r in rows if r.mode != "failed"]
     report = {"input": str(input_path), "truth": str(truth_path) if truth_path else None,
               "kind": inp.kind, "pipelines": [], "status": 0}
     errors = {}
     for row in rows:
         entry = {"name": row.name, "mode": row.mode, "runtime_s": row.runtime_s}
+        if row.mode == "failed":
+            entry.update(status="failed", error=row.extra["error"])
+            report["status"] = 1
+            report["pipelines"].append(entry)
+            continue
         if truth is not None:
             m, d, _ = score(row, truth)
             entry.update(m)
@@ -323,6 +343,6 @@ def run_realdata(input_path: str | Path, truth_path: str | Path | None = None,
     md = _markdown(report)
     atomic_write(out / "report.md", lambda fh: fh.write(md))
     if figures:
-        realdata_plots.write_figures(out, rows, truth, errors, meas, gnss)
+        realdata_plots.write_figures(out, ok_rows, truth, errors, meas, gnss)
     return report
 

@@ -77,3 +77,22 @@ def test_berlin_best_rows(tmp_path):
     assert mix["rmse_2d_m"] == pytest.approx(4.95, abs=0.05)
     assert mix["rmse_2d_m"] <= 7.5 and mix["max_2d_m"] <= 15.0  # targets
     assert all(r["coverage"] >= 0.95 for r in rows.values())
+
+
+def test_malformed_librsf_file_exits_2_naming_the_line(tmp_path, capsys):
+    bad = tmp_path / "in.txt"
+    lines = (LAB / "Indoor_UWB_Input.txt").read_text().splitlines()
+    lines[5] = lines[5].replace("0.01", "nan", 1)
+    bad.write_text("\n".join(lines) + "\n")
+    rc = main(["run", "--dataset", str(bad), "--out", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"{bad}:6:" in err and "non-finite" in err
+    assert not (tmp_path / "o" / "report.json").exists()
+
+
+def test_scenario_options_refused_for_recorded_data(tmp_path, capsys):
+    rc = main(["run", "--dataset", str(LAB / "Indoor_UWB_Input.txt"), "--seed", "3",
+               "--out", str(tmp_path)])
+    assert rc == 2
+    assert "recorded data" in capsys.readouterr().err
