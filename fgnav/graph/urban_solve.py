@@ -14,10 +14,11 @@ Pseudorange handlings (``handling``):
   residuals by EM.
 
 :func:`solve_batch` is Levenberg-Marquardt over all epochs (the smoother).
-:func:`solve_causal` is iSAM2, one update per epoch; the position reported for epoch k is
-the estimate right after epoch k's update (a filter output). Its mixture variant fits the
-mixture by EM over the residuals of the last ``window_s`` seconds after each update and weights
-each new epoch's pseudoranges with the current mixture at the predicted state.
+:func:`solve_causal` is gtsam's ``BatchFixedLagSmoother`` (QR, older states marginalised), one
+update per epoch; the position reported for epoch k is the estimate right after epoch k's
+update (a filter output). Its mixture variant weights each new epoch's pseudoranges with the
+current mixture at the predicted state (weights frozen at insertion); the re-weighting causal
+mixture is :func:`fgnav.graph.urban_window.solve_window_mixture`.
 """
 
 from __future__ import annotations
@@ -244,7 +245,7 @@ def solve_causal(pb: UrbanProblem, handling: str = "none", *, clock: ClockModel 
     (:func:`~fgnav.graph.urban_init.align_dead_reckoning`); afterwards the previous estimate
     moved by the odometry. The mixture handling weights each new epoch's pseudoranges with the
     current mixture at the predicted state, then refits the mixture by EM over the normalised
-    residuals of the last ``lag_s`` seconds (each taken right after its own epoch's update).
+    innovations (residuals at the predicted state) of the last ``lag_s`` seconds.
 
     Raises
     ------
