@@ -79,6 +79,16 @@ def test_berlin_best_rows(tmp_path):
     assert all(r["coverage"] >= 0.95 for r in rows.values())
 
 
+@pytest.mark.slow
+def test_berlin_best_causal_row(tmp_path):
+    """The fixed-lag smoother with the one-sided Tukey kernel (about 3 min)."""
+    _, rows = _run(tmp_path, BERLIN, "Berlin_Potsdamer_Platz", "window:atukey")
+    r = rows["window:atukey"]
+    assert r["mode"] == "causal" and r["coverage"] == 1.0
+    assert r["rmse_2d_m"] == pytest.approx(12.01, abs=0.05)  # 5 cm
+    assert r["rmse_3d_m"] == pytest.approx(22.61, abs=0.05)
+
+
 def test_malformed_librsf_file_exits_2_naming_the_line(tmp_path, capsys):
     bad = tmp_path / "in.txt"
     lines = (LAB / "Indoor_UWB_Input.txt").read_text().splitlines()
