@@ -252,7 +252,7 @@ def _kernel_weights(pb, handling, resid):
     if handling not in model.KERNELS:
         return np.ones(pb.n)
     return np.array([model.range_noise(pb.sigma_m[k], handling).robust().weight(
-        -resid[k] / pb.sigma_m[k]) for k in range(pb.n)])
+        resid[k] / pb.sigma_m[k]) for k in range(pb.n)])
 
 
 def _calib(vals, pb, calibrate):
@@ -398,7 +398,7 @@ def solve_indoor_causal(pb: IndoorProblem, init_pose: gtsam.Pose2, handling: str
             r = -range_factor(pb, k, gtsam.noiseModel.Isotropic.Sigma(1, 1.0), calibrate) \
                 .unwhitenedError(est)[0]
             weight[k] = model.range_noise(pb.sigma_m[k], handling).robust().weight(
-                -r / pb.sigma_m[k])
+                r / pb.sigma_m[k])
     bias, scale = _calib(est, pb, calibrate)
     return IndoorSolution(t_s=pb.t_s, pos_m=pos, weight=weight,
                           runtime_s=time.perf_counter() - t0, bias_m=bias, scale=scale)

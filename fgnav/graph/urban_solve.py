@@ -136,12 +136,18 @@ def _positions(pb: UrbanProblem, values: gtsam.Values) -> np.ndarray:
 
 
 def _kernel_weights(pb, handling, resid_m):
+    """The kernel's weight of each pseudorange at residual ``resid_m`` (measured - predicted).
+
+    gtsam's ``Robust`` model evaluates its estimator at minus the factor's whitened error
+    h(x) - z, i.e. at (z - h(x)) / sigma (checked numerically: a one-sided kernel's loss is
+    reduced for a measurement too long), so the weight is taken at ``resid_m / sigma``.
+    """
     if handling not in model.KERNELS:
         return np.ones(resid_m.size)
     w = np.empty(resid_m.size)
     for i in range(resid_m.size):
         nm = model.range_noise(pb.sigma_m[i], handling)
-        w[i] = nm.robust().weight(-resid_m[i] / pb.sigma_m[i])
+        w[i] = nm.robust().weight(resid_m[i] / pb.sigma_m[i])
     return w
 
 

@@ -45,7 +45,6 @@ def test_labyrinth_best_rows(tmp_path):
     assert (out / "track.png").exists() and (out / "weights.png").exists()
 
 
-@pytest.mark.slow
 def test_labyrinth_rwgh_and_mixture(tmp_path):
     _, rows = _run(tmp_path, LAB, "Indoor_UWB", "trilat:rwgh,trilat:irwgh,batch:mixture")
     assert rows["trilat:rwgh"]["rmse_2d_m"] == pytest.approx(0.2327, abs=1e-3)  # 1 mm

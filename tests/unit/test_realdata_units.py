@@ -88,3 +88,20 @@ def test_alignment_recovers_rotation_and_shift_despite_outliers():
     ang, shift = align_dead_reckoning(dr, fix)
     assert ang == pytest.approx(a, abs=0.01)
     np.testing.assert_allclose(shift, [100.0, -40.0], atol=1.5)
+
+
+def test_one_sided_kernel_weight_is_taken_at_measured_minus_predicted():
+    """The convention the real-data weights rely on: gtsam's Robust model evaluates its
+    estimator at (z - h(x)) / sigma, so a range measured too long is the down-weighted one."""
+    gtsam = pytest.importorskip("gtsam")
+    from fgnav.graph import model
+
+    nm = model.range_noise(0.1, "acauchy")
+    v = gtsam.Values()
+    v.insert(0, gtsam.Pose2(0, 0, 0))
+    v.insert(1, gtsam.Point2(5, 0))
+    for z, long_ in ((6.0, True), (4.0, False)):
+        f = gtsam.RangeFactor2D(0, 1, z, nm)
+        resid = z - 5.0
+        assert f.error(v) == pytest.approx(nm.robust().loss(resid / 0.1))
+        assert (nm.robust().weight(resid / 0.1) < 0.1) == long_
