@@ -9,6 +9,12 @@ x(k) of the window ending at k: only data up to t_k is used. This is libRSF's sl
 adaptive mixture in spirit; unlike a fixed-lag smoother with weights frozen at insertion,
 every measurement in the window is re-weighted as the mixture and the state improve.
 
+Until the first window is full (``window_s`` after the start) the pseudoranges carry a robust
+kernel (``bootstrap_kernel``, default the one-sided Tukey: reflected signals arrive late)
+instead of the mixture: EM needs a window's worth of residuals to separate line-of-sight from
+late signals, and the state it starts from must already be robust. The mixture is first fitted
+to the residuals of that robust solution.
+
 States leaving the window are dropped without a marginal prior; the window's first pose gets
 the loose prior of :func:`fgnav.graph.urban.prior_factors`. While the vehicle has dead-reckoned
 less than ``align_until_m``, a new pose starts at the dead reckoning aligned to the SPP fixes
@@ -25,6 +31,7 @@ import numpy as np
 
 from fgnav.constants import C_M_PER_S
 from fgnav.errors import SolverError
+from fgnav.graph import model
 from fgnav.graph.mixture import fit_mixture
 from fgnav.graph.urban import (
     ISB,
@@ -71,7 +78,8 @@ def _keys(pb, k):
 
 def solve_window_mixture(pb: UrbanProblem, *, clock: ClockModel = TCXO, window_s: float = 20.0,
                          align_until_m: float = 50.0, lm_iterations: int = 10,
-                         em_iterations: int = 5) -> UrbanSolution:
+                         em_iterations: int = 5, bootstrap_kernel: str | None = "atukey"
+                         ) -> UrbanSolution:
     """The causal sliding-window mixture (module docstring).
 
     Raises
@@ -135,12 +143,18 @@ def solve_window_mixture(pb: UrbanProblem, *, clock: ClockModel = TCXO, window_s
                 for f in fixed[j][2 if has_glonass(pb, j) else 1:]:
                     g.add(f)
         rows = np.concatenate([pb.rows(j) for j in range(lo, k + 1)])
-        z = window_residuals(pb, est, rows) / pb.sigma_m[rows]
-        w, m = mix.factor_terms(z, cls[rows])
-        for jj, i in enumerate(rows):
-            g.add(pseudorange_factor(
-                pb, int(i), gtsam.noiseModel.Isotropic.Sigma(1, pb.sigma_m[i] / math.sqrt(w[jj])),
-                pr_offset_m=pb.sigma_m[i] * m[jj]))
+        full = pb.t_s[k] - pb.t_s[0] >= window_s
+        if full:
+            z = window_residuals(pb, est, rows) / pb.sigma_m[rows]
+            w, m = mix.factor_terms(z, cls[rows])
+            for jj, i in enumerate(rows):
+                sd = pb.sigma_m[i] / math.sqrt(w[jj])
+                g.add(pseudorange_factor(pb, int(i), gtsam.noiseModel.Isotropic.Sigma(1, sd),
+                                         pr_offset_m=pb.sigma_m[i] * m[jj]))
+        else:
+            for i in rows:
+                g.add(pseudorange_factor(pb, int(i), model.range_noise(pb.sigma_m[i],
+                                                                       bootstrap_kernel)))
         win = gtsam.Values()
         for key in [ISB] + [kk for j in range(lo, k + 1) for kk in _keys(pb, j)]:
             if gtsam.Symbol(key).chr() == ord("x"):
@@ -154,7 +168,7 @@ def solve_window_mixture(pb: UrbanProblem, *, clock: ClockModel = TCXO, window_s
         pos[k] = pb.frame.to_e(p)
         est.update(res)
         z = window_residuals(pb, res, rows) / pb.sigma_m[rows]
-        if pb.t_s[k] - pb.t_s[0] >= window_s:
+        if full or pb.t_s[k + 1 if k + 1 < E else k] - pb.t_s[0] >= window_s:
             mix = fit_mixture(z, mix, cls[rows], iterations=em_iterations)
         now = pb.rows(k)
         weight[now] = mix.responsibilities(z[-now.size:], cls[now])[:, 0]
