@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fgnav.apps import realdata
 from fgnav.cli import main
+from fgnav.errors import SolverError
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "librsf"
 LAB = DATA / "indoor_uwb_labyrinth"
@@ -87,3 +89,20 @@ def test_berlin_best_causal_row(tmp_path):
     assert r["rmse_2d_m"] == pytest.approx(11.45, abs=0.05)  # 5 cm
     assert r["rmse_3d_m"] == pytest.approx(18.87, abs=0.05)
     assert r["rmse_2d_m"] <= 12.0 and r["rmse_3d_m"] <= 22.0  # targets
+
+
+def test_a_failing_pipeline_is_a_failed_row_and_status_1(tmp_path, monkeypatch):
+    def boom(*a, **k):
+        raise SolverError("isam2:none: update at epoch 3 failed (test)")
+
+    monkeypatch.setattr(realdata.indoor, "solve_indoor_causal", boom)
+    out = tmp_path / "run"
+    rc = main(["run", "--dataset", str(LAB / "Indoor_UWB_Input.txt"), "--truth",
+               str(LAB / "Indoor_UWB_GT.txt"), "--pipelines", "trilat:none,isam2:none",
+               "--out", str(out)])
+    assert rc == 1
+    rep = json.loads((out / "report.json").read_text())
+    bad = [p for p in rep["pipelines"] if p["name"] == "isam2:none"][0]
+    assert bad["status"] == "failed" and "epoch 3" in bad["error"]
+    assert "isam2:none failed" in (out / "report.md").read_text()
+    assert (out / "positions_trilat_none_epoch.csv").exists()
