@@ -106,3 +106,22 @@ def test_a_failing_pipeline_is_a_failed_row_and_status_1(tmp_path, monkeypatch):
     assert bad["status"] == "failed" and "epoch 3" in bad["error"]
     assert "isam2:none failed" in (out / "report.md").read_text()
     assert (out / "positions_trilat_none_epoch.csv").exists()
+
+
+def test_malformed_librsf_file_exits_2_naming_the_line(tmp_path, capsys):
+    bad = tmp_path / "in.txt"
+    lines = (LAB / "Indoor_UWB_Input.txt").read_text().splitlines()
+    lines[5] = lines[5].replace("0.01", "nan", 1)
+    bad.write_text("\n".join(lines) + "\n")
+    rc = main(["run", "--dataset", str(bad), "--out", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"{bad}:6:" in err and "non-finite" in err
+    assert not (tmp_path / "o" / "report.json").exists()
+
+
+def test_scenario_options_refused_for_recorded_data(tmp_path, capsys):
+    rc = main(["run", "--dataset", str(LAB / "Indoor_UWB_Input.txt"), "--seed", "3",
+               "--out", str(tmp_path)])
+    assert rc == 2
+    assert "recorded data" in capsys.readouterr().err
