@@ -276,7 +276,7 @@ def load_librsf(path: str | Path) -> LibrsfInput:
         _require(p, "pseudorange3", a, ln, [1], a[:, 1] > 0, "pseudorange must be > 0")
         _require(p, "pseudorange3", a, ln, [7], np.isin(a[:, 7], [1, 2, 4, 8, 16, 32]),
                  "system must be 1, 2, 4, 8, 16 or 32")
-        _require(p, "pseudorange3", a, ln, [9], np.abs(a[:, 8]) <= 90.0,
+        _require(p, "pseudorange3", a, ln, [8], np.abs(a[:, 8]) <= 90.0,
                  "elevation must be within +-90 deg")
         pr = Pseudoranges(t_s=a[:, 0].copy(), pr_m=a[:, 1].copy(), var_m2=a[:, 2].copy(),
                           sat_ecef_m=a[:, 3:6].copy(), sat_id=a[:, 6].astype(np.int64),
