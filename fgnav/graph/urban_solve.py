@@ -16,9 +16,9 @@ Pseudorange handlings (``handling``):
 :func:`solve_batch` is Levenberg-Marquardt over all epochs (the smoother).
 :func:`solve_causal` is gtsam's ``BatchFixedLagSmoother`` (QR, older states marginalised), one
 update per epoch; the position reported for epoch k is the estimate right after epoch k's
-update (a filter output). Its mixture variant weights each new epoch's pseudoranges with the
-current mixture at the predicted state (weights frozen at insertion); the re-weighting causal
-mixture is :func:`fgnav.graph.urban_window.solve_window_mixture`.
+update (a filter output), for the Gaussian and kernel handlings. The causal mixture is
+:func:`fgnav.graph.urban_window.solve_window_mixture` (a fixed-lag smoother freezes each
+factor's weight at insertion, which the mixture cannot live with: measured 37.8 m 2-D).
 """
 
 from __future__ import annotations
@@ -96,8 +96,9 @@ def _check(handling: str, causal: bool) -> None:
     if handling not in HANDLINGS:
         raise ConfigError("nlos", f"unknown pseudorange handling {handling!r}; one of "
                           f"{', '.join(HANDLINGS)}")
-    if causal and handling == "gnc":
-        raise ConfigError("nlos", "gnc is a batch method; use it with the batch estimator")
+    if causal and handling in ("gnc", "mixture"):
+        raise ConfigError("nlos", f"{handling} is not a fixed-lag handling (gnc: batch only;"
+                          " the causal mixture is urban_window.solve_window_mixture)")
 
 
 def _base_graph(pb: UrbanProblem, clock: ClockModel):
@@ -249,9 +250,8 @@ def solve_causal(pb: UrbanProblem, handling: str = "none", *, clock: ClockModel 
     Initial values use only the past: while the vehicle has dead-reckoned less than
     ``align_until_m``, a new pose is the dead reckoning aligned to the SPP fixes so far
     (:func:`~fgnav.graph.urban_init.align_dead_reckoning`); afterwards the previous estimate
-    moved by the odometry. The mixture handling weights each new epoch's pseudoranges with the
-    current mixture at the predicted state, then refits the mixture by EM over the normalised
-    innovations (residuals at the predicted state) of the last ``lag_s`` seconds.
+    moved by the odometry. The causal mixture is
+    :func:`fgnav.graph.urban_window.solve_window_mixture` (it re-weights the whole window).
 
     Raises
     ------
@@ -265,8 +265,6 @@ def solve_causal(pb: UrbanProblem, handling: str = "none", *, clock: ClockModel 
     E = pb.n_epochs
     pos = np.full((E, 3), np.nan)
     weight = np.ones(pb.pr_m.size)
-    mix = MIXTURE_START
-    cls = cn0_class(pb.cn0_dbhz)
     dr, dr_yaw = dead_reckon_2d(pb.t_s, pb.odo_vel_b_mps[:, 0], pb.odo_rate_b_radps[:, 2])
     travelled = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(dr, axis=0), axis=1))]
     spp_t = pb.frame.to_t(pb.spp_ecef_m)
@@ -274,7 +272,6 @@ def solve_causal(pb: UrbanProblem, handling: str = "none", *, clock: ClockModel 
     lm.setMaxIterations(20)
     lm.setLinearSolverType("MULTIFRONTAL_QR")
     smoother = gtsam.BatchFixedLagSmoother(lag_s, lm)
-    buf: list[tuple[float, np.ndarray, np.ndarray]] = []
     est = None
     for k in range(E):
         vals = gtsam.Values()
@@ -316,16 +313,8 @@ def solve_causal(pb: UrbanProblem, handling: str = "none", *, clock: ClockModel 
         if has_glonass(pb, k):
             g.add(isb_factor(k, lin))
         rows = pb.rows(k)
-        if handling == "mixture":
-            z_pred = pseudorange_residuals(pb, lin, rows) / pb.sigma_m[rows]
-            w, m = mix.factor_terms(z_pred, cls[rows])
-            for j, i in enumerate(rows):
-                sd = pb.sigma_m[i] / math.sqrt(w[j])
-                g.add(pseudorange_factor(pb, int(i), gtsam.noiseModel.Isotropic.Sigma(1, sd),
-                                         pr_offset_m=pb.sigma_m[i] * m[j]))
-        else:
-            for i in rows:
-                g.add(pseudorange_factor(pb, int(i), _noise(pb.sigma_m[i], handling)))
+        for i in rows:
+            g.add(pseudorange_factor(pb, int(i), _noise(pb.sigma_m[i], handling)))
         try:
             smoother.update(g, vals, stamps)
             est = smoother.calculateEstimate()
@@ -337,17 +326,7 @@ def solve_causal(pb: UrbanProblem, handling: str = "none", *, clock: ClockModel 
             raise SolverError(f"window:{handling}: non-finite estimate at epoch {k}")
         pos[k] = pb.frame.to_e(p)
         r = pseudorange_residuals(pb, est, rows)
-        if handling == "mixture":
-            weight[rows] = mix.responsibilities(r / pb.sigma_m[rows], cls[rows])[:, 0]
-            buf.append((float(pb.t_s[k]), z_pred, cls[rows]))
-            while buf[0][0] < pb.t_s[k] - lag_s:
-                buf.pop(0)
-            mix = fit_mixture(np.concatenate([b_[1] for b_ in buf]), mix,
-                              np.concatenate([b_[2] for b_ in buf]), iterations=10)
-        else:
-            weight[rows] = _kernel_weights(pb, handling, r)
+        weight[rows] = _kernel_weights(pb, handling, r)
     info = {"lag_s": lag_s}
-    if handling == "mixture":
-        info["mixture"] = mix.as_dict()
     return UrbanSolution(t_s=pb.t_s, pos_ecef_m=pos, weight=weight,
                          runtime_s=time.perf_counter() - t0, info=info)
