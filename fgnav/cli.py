@@ -17,6 +17,7 @@ from pathlib import Path
 from fgnav import __version__
 from fgnav.apps.fuse import PIPELINES as FUSE_PIPELINES
 from fgnav.apps.fuse import run_fuse
+from fgnav.apps.realdata import GNSS_PIPELINES, UWB2D_PIPELINES, run_realdata
 from fgnav.bench import bench_to_file, format_summary
 from fgnav.config import EstimatorConfig
 from fgnav.errors import ConfigError, FgnavError
@@ -29,6 +30,7 @@ from fgnav.experiment import (
     shape_of_scenario,
 )
 from fgnav.measurements import load_dataset, npz_path, save_dataset
+from fgnav.measurements.librsf import is_librsf_text
 from fgnav.outputs import RunFolder, check_output_file, check_writable_dir
 from fgnav.pipelines import catalogue, resolve_names
 from fgnav.pipelines.checks import check_fit
@@ -93,12 +95,29 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_run(args) -> int:
+    librsf = args.dataset is not None and is_librsf_text(args.dataset)
     if args.pipelines == "list":
+        if librsf:
+            print("GNSS (pseudorange3):", ", ".join(GNSS_PIPELINES))
+            print("2-D UWB (range2):   ", ", ".join(UWB2D_PIPELINES))
+            return 0
         for name, spec in catalogue().items():
             print(f"{name:24s} {spec.description}")
         return 0
     tty = sys.stderr.isatty() and not args.quiet
     say = _stderr_progress(tty)
+    if librsf:
+        if args.scenario or args.overrides or args.seed is not None or args.duration is not None:
+            raise ConfigError("dataset", "a libRSF file is recorded data: drop SCENARIO, --set,"
+                              " --seed and --duration")
+        out = args.out or Path("results/realdata")
+        with RunFolder(out, "--out", REAL_DATA_OUTPUTS):
+            report = run_realdata(args.dataset, args.truth, args.pipelines, out, args.figures,
+                                  say)
+        print(f"wrote {out}/ (report.json, report.md)")
+        return report["status"]
+    if args.truth is not None:
+        raise ConfigError("truth", "--truth scores a libRSF text dataset; an .npz holds its own")
     if args.dataset is not None:
         if args.scenario:
             raise ConfigError("dataset", "--dataset takes the data from the file; drop SCENARIO")
@@ -244,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="comma-separated pipeline names (estimator:nlos), 'all', or 'list' to show them",
     )
+    pr.add_argument("--truth", type=Path, default=None,
+                    help="ground-truth file of a libRSF text --dataset (scoring only)")
     pr.add_argument("--out", type=Path, default=None, help="run folder (default results/...)")
     pr.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     pr.add_argument(
