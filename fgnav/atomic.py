@@ -1,23 +1,25 @@
 """Atomic file writes: nothing half-written ever stands under the final name.
 
-A write goes to a hidden temporary file beside the target, ``.<name>.<pid>.<random>.tmp``, is
+A write goes to a hidden temporary file beside the target, ``.<name>.<host>.<pid>.<random>.tmp``, is
 fsync'ed and then renamed over the target. The temporary file is removed when the write raises
 (including ``KeyboardInterrupt`` and the ``SystemExit`` the command line raises on SIGTERM). A
 writer killed outright (SIGKILL, power loss) cannot clean up; the next write into the same
-folder removes the temporary files of writers whose process no longer exists.
+folder removes the temporary files of writers on this host whose process no longer exists.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import socket
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 __all__ = ["atomic_write", "write_text", "remove_stale_temporaries"]
 
-_TMP = re.compile(r"^\..+\.(\d+)\.[^.]+\.tmp$")
+_HOST = socket.gethostname().replace(".", "-")
+_TMP = re.compile(r"^\..+\.(?P<host>[^.]+)\.(?P<pid>\d+)\.[^.]+\.tmp$")
 
 
 def _read_umask() -> int:
@@ -48,7 +50,8 @@ def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
         return removed
     for p in entries:
         m = _TMP.match(p.name)
-        if m and int(m.group(1)) != os.getpid() and not _alive(int(m.group(1))):
+        if (m and m["host"] == _HOST and int(m["pid"]) != os.getpid()
+                and not _alive(int(m["pid"]))):  # another host's writers are not ours to judge
             try:
                 p.unlink()
                 removed.append(p)
@@ -66,7 +69,7 @@ def atomic_write(path: str | os.PathLike, write: Callable, *, binary: bool = Fal
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path.parent)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.",
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{_HOST}.{os.getpid()}.",
                                suffix=".tmp")
     try:
         # mkstemp creates the file 0600; a result file gets the mode open() would give it.

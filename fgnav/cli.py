@@ -33,7 +33,7 @@ from fgnav.measurements import load_dataset, npz_path, save_dataset
 from fgnav.measurements.librsf import is_librsf_text
 from fgnav.outputs import RunFolder, check_output_file, check_writable_dir
 from fgnav.pipelines import catalogue, resolve_names
-from fgnav.pipelines.checks import check_fit
+from fgnav.pipelines.checks import check_fit, drop_unfit
 from fgnav.scenario import load_scenario, parse_override
 from fgnav.sim import check_memory, simulate
 
@@ -94,6 +94,20 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _fitting(names, config, shape, asked) -> list[str]:
+    """Named pipelines must all fit the data (else exit 2); from a default set (``asked`` None)
+    the ones that cannot run are left out, with a note."""
+    if asked is not None:
+        check_fit(names, config, shape)
+        return names
+    kept, dropped = drop_unfit(names, config, shape)
+    for name, why in dropped.items():
+        print(f"fgnav: note: {name} left out of the default set: {why}", file=sys.stderr)
+    if not kept:
+        check_fit(names, config, shape)  # nothing fits: say why
+    return kept
+
+
 def cmd_run(args) -> int:
     librsf = args.dataset is not None and is_librsf_text(args.dataset)
     if args.pipelines == "list":
@@ -125,23 +139,28 @@ def cmd_run(args) -> int:
             raise ConfigError("dataset", "--seed and --duration choose what to simulate; a"
                               " recorded dataset has neither (drop them)")
         ds = load_dataset(args.dataset)
+        if args.exponent_sweep and ds.truth is None:
+            raise ConfigError("exponent-sweep", "the exponent sweep scores against truth, and"
+                              " the dataset has none")
         base = ds.scenario.estimators if ds.scenario is not None else EstimatorConfig()
         config = base.with_overrides([parse_override(o) for o in args.overrides])
-        names = resolve_names(args.pipelines, truth=ds.truth is not None)
-        check_fit(names, config, shape_of_dataset(ds))
+        names = _fitting(resolve_names(args.pipelines, truth=ds.truth is not None), config,
+                         shape_of_dataset(ds), args.pipelines)
         out = args.out if args.out is not None else default_out_dir(ds)
-        check_writable_dir(out, "--out")
+        check_writable_dir(out, "--out", create=False)
     else:
         scenario = _load(args)
-        names = resolve_names(args.pipelines)
         check_warmup(scenario.duration_s, "duration_s")
         config = scenario.estimators
-        check_fit(names, config, shape_of_scenario(scenario))
+        names = _fitting(resolve_names(args.pipelines), config, shape_of_scenario(scenario),
+                         args.pipelines)
         out = args.out if args.out is not None else default_out_dir(scenario)
-        check_writable_dir(out, "--out")
+        check_writable_dir(out, "--out", create=False)
         check_memory(scenario)
         ds = simulate(scenario, progress=say)
-    check_warmup(float(ds.t_gnss_s[-1]) if ds.t_gnss_s.size else 0.0, "dataset")
+    if not ds.t_gnss_s.size:
+        raise ConfigError("dataset", "it has no GNSS epoch: nothing can be scored or solved")
+    check_warmup(float(ds.t_gnss_s[-1] - ds.t_imu_s[0]), "dataset")
     print(describe_dataset(ds))
     outcome = run(ds, names, config, out=out, exponent_sweep_table=args.exponent_sweep,
                   figures=args.figures, progress=tty, say=say)

@@ -27,7 +27,7 @@ from fgnav.health import dataset_warnings, solution_health
 from fgnav.measurements import Dataset
 from fgnav.metrics import DEFAULT_WARMUP_S, nlos_scores, position_metrics, relative_metrics
 from fgnav.nlos.processors import Rwgh
-from fgnav.outputs import RunFolder, check_writable_dir
+from fgnav.outputs import RunFolder
 from fgnav.pipelines import PipelineResult, RunContext, get
 from fgnav.pipelines.checks import RunShape
 from fgnav.plots import write_figures
@@ -165,11 +165,32 @@ def _row(ds: Dataset, r: PipelineResult, warmup_s: float,
             row["rwgh_epochs_rejected"] = int(r.record.rejected.sum())
     if r.host.info.get("failures"):
         row["failures"] = r.host.info["failures"]
-    row["health"] = solution_health(ds, r.host, r.uavs)
     wingmen = _wingmen_of(r, shared)
+    row["health"] = solution_health(ds, r.host, [r.host, *(wingmen or [])])
     if ds.truth is not None and wingmen:
         row.update(relative_metrics(r.host, wingmen, ds, warmup_s))
     return row
+
+
+def _config_json(d):
+    """A configuration as JSON values: non-finite numbers as strings ("inf"), so that a report
+    states the setting it ran with (JSON has no inf)."""
+    if isinstance(d, dict):
+        return {k: _config_json(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return [_config_json(v) for v in d]
+    if isinstance(d, float) and not np.isfinite(d):
+        return str(d)
+    return d
+
+
+def _scenario_json(s: Scenario | None, config: EstimatorConfig) -> dict | None:
+    """The resolved scenario, its estimator sections replaced by the ones the run used."""
+    if s is None:
+        return None
+    d = scenario_to_dict(s)
+    d.update(dataclasses.asdict(config))
+    return _config_json(d)
 
 
 def build_report(ds: Dataset, results: list[PipelineResult], ctx: RunContext, *,
@@ -185,8 +206,8 @@ def build_report(ds: Dataset, results: list[PipelineResult], ctx: RunContext, *,
     warnings += [f"{f['name']}: failed: {f['error']}" for f in failures or []]
     return {
         "fgnav_version": __version__,
-        "scenario": scenario_to_dict(s) if s is not None else None,
-        "estimators": dataclasses.asdict(ctx.config),
+        "scenario": _scenario_json(s, ctx.config),
+        "estimators": _config_json(dataclasses.asdict(ctx.config)),
         "seed": s.seed if s is not None else None,
         "duration_s": float(ds.t_imu_s[-1] - ds.t_imu_s[0]),
         "warmup_s": warmup_s,
@@ -255,20 +276,21 @@ def run(ds: Dataset, names: list[str], config: EstimatorConfig, *, out: Path | N
         Write the PNG figures.
     """
     out = Path(out) if out is not None else default_out_dir(ds)
-    check_writable_dir(out, "--out")
-    summary = describe_dataset(ds)
-    t0 = time.perf_counter()
-    ctx = RunContext(ds, config)
-    results, failures = run_pipelines(ctx, names, progress=progress)
-    report = build_report(ds, results, ctx, failures=failures)
     if exponent_sweep_table:
         ds.require_truth("the exponent sweep")
-        if say:
-            say("exponent sweep (thesis Table 6.1)")
-        report["exponent_sweep"] = exponent_sweep(ctx)
-    report["total_runtime_s"] = time.perf_counter() - t0
-    md = render_markdown(report, summary)
+    summary = describe_dataset(ds)
+    # The folder is held from before the first pipeline to the last file written.
     with RunFolder(out, "--out", RUN_OUTPUTS):
+        t0 = time.perf_counter()
+        ctx = RunContext(ds, config)
+        results, failures = run_pipelines(ctx, names, progress=progress)
+        report = build_report(ds, results, ctx, failures=failures)
+        if exponent_sweep_table:
+            if say:
+                say("exponent sweep (thesis Table 6.1)")
+            report["exponent_sweep"] = exponent_sweep(ctx)
+        report["total_runtime_s"] = time.perf_counter() - t0
+        md = render_markdown(report, summary)
         write_report(out, report, md)
         if figures:
             write_figures(out, ds, results, DEFAULT_WARMUP_S)

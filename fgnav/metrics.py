@@ -37,7 +37,7 @@ NEES_BOUNDS_95_3DOF = (float(chi2.ppf(0.025, 3)), float(chi2.ppf(0.975, 3)))
 
 def evaluation_times(ds: Dataset, warmup_s: float = DEFAULT_WARMUP_S) -> np.ndarray:
     """The metric grid: GNSS epoch times at or after ``warmup_s``."""
-    t = ds.t_gnss_s[ds.t_gnss_s >= warmup_s - 1e-9]
+    t = ds.t_gnss_s[ds.t_gnss_s - ds.t_imu_s[0] >= warmup_s - 1e-9]
     if t.size == 0:
         raise ValueError(f"no evaluation epochs: the run is shorter than the warm-up {warmup_s} s")
     return t

@@ -30,17 +30,25 @@ LOCK_NAME = ".fgnav.lock"
 """Name of the lock file a :class:`RunFolder` holds while it is in use."""
 
 
-def check_writable_dir(path: Path, option: str) -> None:
-    """``path`` is (or can be made) a folder we can write into; creates it."""
+def check_writable_dir(path: Path, option: str, *, create: bool = True) -> None:
+    """``path`` is (or can be made) a folder we can write into.
+
+    With ``create`` the folder is made; without, nothing is left behind: the nearest existing
+    ancestor is probed with a temporary file instead.
+    """
     path = Path(path)
+    existing = path
     for parent in (path, *path.parents):
         if parent.exists():
             if not parent.is_dir():
                 raise ConfigError(option, f"'{parent}' exists and is not a folder")
+            existing = parent
             break
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".fgnav-probe-"):
+        if create:
+            path.mkdir(parents=True, exist_ok=True)
+            existing = path
+        with tempfile.NamedTemporaryFile(dir=existing, prefix=".fgnav-probe-"):
             pass
     except OSError as exc:
         raise ConfigError(option, f"cannot write into '{path}': {exc.strerror or exc}") from None
@@ -58,7 +66,7 @@ def check_output_file(path: str | os.PathLike, option: str) -> Path:
         if st is not None and not stat.S_ISREG(st.st_mode):
             raise ConfigError(option, f"'{path}' is not a regular file (a device or pipe);"
                               " writing would replace it")
-    check_writable_dir(path.parent if str(path.parent) else Path("."), option)
+    check_writable_dir(path.parent if str(path.parent) else Path("."), option, create=False)
     return path
 
 

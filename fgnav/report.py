@@ -80,7 +80,7 @@ def format_pipeline_table(rows: list[dict]) -> str:
         h = r["host"]
         if "rmse_ecef_m" not in h:  # no truth: the solution's own claims
             lines.append(f"| {r['name']} | {r['mode']} | not scored (no truth); claimed 3D"
-                         f" 1-sigma mean {_f(h['pos_sd_3d_m_mean'])} m |" + " |" * 8
+                         f" 1-sigma mean {_f(h['pos_sd_3d_m_mean'])} m |" + " |" * 7
                          + f" {_f(r['runtime_s'], 1)} |")
             continue
         e, n = h["rmse_ecef_m"], h["rmse_enu_m"]

@@ -162,6 +162,9 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
         a = data.pop(key)
         if a.dtype.kind != "f":
             raise DataError(f"'{key}' has dtype {a.dtype}, expected float64")
+        want = (3,) if f.name == "init_att_sd_rad" else ()
+        if a.shape != want:
+            raise DataError(f"'{key}' has shape {a.shape}, expected {want or 'a scalar ()'}")
         spec_kw[f.name] = tuple(float(x) for x in a) if a.ndim == 1 else float(a)
     missing = [n for n in MEASUREMENT_ARRAYS if n not in data]
     if missing:

@@ -2,6 +2,8 @@
 
 :func:`check_fit` refuses, with a :class:`~fgnav.errors.ConfigError` naming the keys:
 
+* a UWB rate that is not a multiple of the GNSS rate (the filters report at the UWB epochs and
+  every row is scored at the GNSS epochs);
 * a covariance rate ``ekf.cov_rate_hz`` that does not divide the IMU rate;
 * graph pipelines whose keyframe rate the sensor rates cannot carry
   (:meth:`fgnav.config.GraphSection.check_rates`);
@@ -22,7 +24,7 @@ from fgnav.nlos.residual_weighting import classic_solve_count, improved_solve_co
 from fgnav.pipelines import catalogue
 from fgnav.pipelines.graph import GRAPH_ESTIMATORS
 
-__all__ = ["RunShape", "check_fit", "MAX_RWGH_SOLVES"]
+__all__ = ["RunShape", "check_fit", "drop_unfit", "MAX_RWGH_SOLVES"]
 
 MAX_RWGH_SOLVES = 100_000
 """Largest number of RWGH subset solves per UWB epoch a run may ask for."""
@@ -42,6 +44,12 @@ def check_fit(names: list[str], config: EstimatorConfig, shape: RunShape) -> Non
     """Refuse pipelines ``names`` that cannot run on ``shape`` with ``config`` (rules above)."""
     cat = catalogue()
     specs = [cat[n] for n in names]
+    ratio = shape.uwb_rate_hz / shape.gnss_rate_hz
+    if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-9:
+        # EKF solutions are reported at the UWB epochs and every row is scored at the GNSS ones
+        raise ConfigError("uwb.rate_hz", f"the UWB rate ({shape.uwb_rate_hz:g} Hz) must be a"
+                          f" multiple of the GNSS rate ({shape.gnss_rate_hz:g} Hz, gnss.rate_hz):"
+                          " the filters report at the UWB epochs and are scored at the GNSS ones")
     cov_hz = config.ekf.cov_rate_hz
     if cov_hz > 0.0:  # every pipeline runs an EKF (the host's, or the wingmen's shared ones)
         n = shape.imu_rate_hz / cov_hz
@@ -72,3 +80,22 @@ def check_fit(names: list[str], config: EstimatorConfig, shape: RunShape) -> Non
         if coop:
             raise ConfigError("pipelines", f"{coop[0]} needs wingmen to range to; the swarm has"
                               " none")
+
+
+def drop_unfit(names: list[str], config: EstimatorConfig, shape: RunShape
+               ) -> tuple[list[str], dict[str, str]]:
+    """``names`` without the pipelines the swarm's shape cannot run (RWGH with too few
+    wingmen, or too many subsets); returns the kept names and ``{dropped name: reason}``. For a
+    default set, where a user named nothing. A configuration that contradicts the sensors
+    (rates) is still refused: it is a mistake, not a property of the data."""
+    check_fit([n for n in names if catalogue()[n].nlos not in ("rwgh", "irwgh")], config,
+              shape)
+    kept, dropped = [], {}
+    for n in names:
+        try:
+            check_fit([n], config, shape)
+        except ConfigError as exc:
+            dropped[n] = str(exc)
+        else:
+            kept.append(n)
+    return kept, dropped

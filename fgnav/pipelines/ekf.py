@@ -13,7 +13,8 @@ __all__ = ["ekf_specs"]
 
 
 def _rows(ctx: RunContext, name: str, h: NlosHandling, host, runtime_s: float, record=None):
-    uavs = [host, *ctx.wingmen] if ctx.wingmen_ready else [host]
+    # a cooperative row stands for the host and the wingmen solutions it used; tc uses none
+    uavs = [host, *ctx.wingmen] if name != "tc:none" else [host]
     return [PipelineResult(name=name, estimator=name.split(":")[0], nlos=h.name, mode="causal",
                            host=host, uavs=uavs, runtime_s=runtime_s,
                            reads_truth=h.reads_truth, record=record)]

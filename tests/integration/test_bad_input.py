@@ -76,7 +76,7 @@ def test_cross_field_rules_refused_before_any_work(tmp_path, capsys, sets, key):
     args = ["run", "quick", "--duration", "70", "--out", str(tmp_path / "o"), "-q"]
     for s in sets:
         args += ["--set", s]
-    if "rwgh" == key:
+    if key in ("rwgh", "nlos.rwgh_min_subset"):
         args += ["--pipelines", "ekf:rwgh"]
     t0 = time.perf_counter()
     _refused(capsys, args, key)
@@ -410,10 +410,15 @@ def test_stale_temporaries_of_dead_writers_are_removed(tmp_path):
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True).stdout.strip()
-    stale = tmp_path / f".report.json.{dead}.abc123.tmp"
+    from fgnav.atomic import _HOST
+
+    stale = tmp_path / f".report.json.{_HOST}.{dead}.abc123.tmp"
     stale.write_text("half")
+    elsewhere = tmp_path / f".report.json.otherhost.{dead}.abc123.tmp"  # e.g. a remote worker
+    elsewhere.write_text("in flight")
     write_text(tmp_path / "report.json", "{}")
     assert not stale.exists()
+    assert elsewhere.exists()
 
 
 def test_sigterm_during_simulate_leaves_no_temporary(tmp_path):
@@ -496,4 +501,74 @@ def test_a_full_disk_mid_run_fails_cleanly(small, tmp_path, capsys, monkeypatch)
                "-q", "--no-figures"])
     err = capsys.readouterr().err
     assert rc == 1 and "No space left on device" in err and "Traceback" not in err
-    assert not [p for p in out.iterdir() if p.name != ".fgnav.lock"], list(out.iterdir())
+    assert not out.exists()  # the folder this run created is removed again, nothing in it
+
+
+def test_review_cases(small, tmp_path, capsys):
+    """Cases a review found: a UWB rate below the GNSS rate, malformed spec fields, a clock that
+    does not start at 0, the tc row's independence from the pipeline order, the exponent sweep
+    without truth."""
+    _refused(capsys, ["run", "quick", "--duration", "70", "--set", "uwb.rate_hz=0.5",
+                      "--pipelines", "ekf:none"], "uwb.rate_hz")
+    for name, value in (("spec_imu_rate_hz", np.array([100.0])),
+                        ("spec_uwb_range_sd_m", np.zeros((2, 2)))):
+        p = _write(tmp_path, {**small[1], name: value}, f"{name}.npz")
+        _refused(capsys, ["run", "--dataset", str(p), "--pipelines", "tc:none"], name)
+    shifted = dict(small[1])
+    for k in ("t_imu_s", "t_gnss_s", "t_uwb_s"):
+        shifted[k] = shifted[k] + 1000.0
+    shifted.pop("scenario_toml")
+    p = _write(tmp_path, shifted, "shifted.npz")
+    reps = []
+    for i, (path, names) in enumerate(((small[0], "tc:none"), (p, "tc:none"),
+                                       (small[0], "ekf:none,tc:none"))):
+        out = tmp_path / f"o{i}"
+        assert main(["run", "--dataset", str(path), "--pipelines", names, "--out", str(out),
+                     "-q", "--no-figures"]) == 0
+        reps.append({r["name"]: r for r in json.loads((out / "report.json").read_text())
+                     ["pipelines"]}["tc:none"])
+    # same epochs scored, same numbers (to the float rounding of times shifted by 1000 s)
+    assert reps[0]["host"]["n_epochs"] == reps[1]["host"]["n_epochs"]
+    assert reps[1]["host"]["rmse_3d_m"] == pytest.approx(reps[0]["host"]["rmse_3d_m"], abs=1e-6)
+    assert reps[0]["host"] == reps[2]["host"] and len(reps[2]["uavs"]) == 1
+    assert "relative_rmse_m" not in reps[2]
+    nt = save_dataset(load_dataset(small[0]).without_truth(), tmp_path / "nt.npz")
+    _refused(capsys, ["run", "--dataset", str(nt), "--pipelines", "ekf:none",
+                      "--exponent-sweep", "--out", str(tmp_path / "es")], "truth")
+    assert not (tmp_path / "es").exists()
+
+
+def test_the_run_folder_is_held_while_the_pipelines_compute(small, tmp_path, monkeypatch):
+    """The lock is taken before the first pipeline runs, not only around the final writes: a
+    second run that starts while the first computes is refused."""
+    import fgnav.experiment
+    from fgnav.errors import ConfigError
+    from fgnav.outputs import RunFolder
+
+    out = tmp_path / "o"
+    seen = []
+    real = fgnav.experiment.run_pipelines
+
+    def run_pipelines_while_probing(ctx, names, **kw):
+        with pytest.raises(ConfigError, match="in use"):
+            with RunFolder(out, "--out", ()):
+                pass
+        seen.append(True)
+        return real(ctx, names, **kw)
+
+    monkeypatch.setattr(fgnav.experiment, "run_pipelines", run_pipelines_while_probing)
+    assert main(["run", "--dataset", str(small[0]), "--pipelines", "tc:none", "--out",
+                 str(out), "-q", "--no-figures"]) == 0
+    assert seen == [True]
+
+
+def test_a_default_set_leaves_out_what_cannot_run(tmp_path, capsys):
+    """With 3 wingmen RWGH cannot run: named, it is refused; in the default set it is left out
+    with a note, and the rest runs."""
+    out = tmp_path / "o"
+    assert main(["run", "quick", "--duration", "70", "--set", "swarm.wingmen=3", "--set",
+                 "uwb.nlos_links=2", "--out", str(out), "-q", "--no-figures"]) == 0
+    err = capsys.readouterr().err
+    assert "ekf:irwgh left out of the default set" in err
+    names = {r["name"] for r in json.loads((out / "report.json").read_text())["pipelines"]}
+    assert "ekf:irwgh" not in names and "ekf:detect" in names
