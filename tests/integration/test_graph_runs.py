@@ -126,7 +126,10 @@ def test_indeterminant_system_is_caught_and_recovered(solver):
     assert position_metrics(out.causal[0], ds, warmup_s=10.0).rmse_3d_m < 2.0
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
+# Seed 1 runs in the default suite; the three-seed pin (one realisation can decide at this
+# length) runs with -m slow.
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow),
+                                  pytest.param(3, marks=pytest.mark.slow)])
 def test_regression_best_graph_beats_thesis_ekf_on_quick(seed):
     """The pin users run: on quick.toml the best graph pipeline (iSAM2, causal, on the ranges the
     ch. 5 detector did not flag) beats every thesis EKF pipeline, causal against causal.
