@@ -88,7 +88,7 @@ def _connect(scheduler: str, timeout_s: float) -> Client:
 
 @contextlib.contextmanager
 def dask_client(workers: int = 1, scheduler: str | None = None, *,
-                connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[Client]:
+                connect_timeout_s: float | None = None) -> Iterator[Client]:
     """A ``distributed.Client`` on a running scheduler, or on a new local process cluster.
 
     Parameters
@@ -97,8 +97,8 @@ def dask_client(workers: int = 1, scheduler: str | None = None, *,
         Worker processes of the local cluster (one thread each); ignored with ``scheduler``.
     scheduler : str, optional
         Address of a running scheduler (``tcp://host:8786``); it is left running.
-    connect_timeout_s : float
-        How long to try to reach ``scheduler`` [s].
+    connect_timeout_s : float, optional
+        How long to try to reach ``scheduler`` [s]; default :data:`CONNECT_TIMEOUT_S`.
 
     Raises
     ------
@@ -108,7 +108,8 @@ def dask_client(workers: int = 1, scheduler: str | None = None, *,
     """
     with contextlib.ExitStack() as stack:
         if scheduler:
-            client = stack.enter_context(_connect(scheduler, connect_timeout_s))
+            timeout = CONNECT_TIMEOUT_S if connect_timeout_s is None else connect_timeout_s
+            client = stack.enter_context(_connect(scheduler, timeout))
         else:
             # Worker warnings (an event loop blocked by a long numba call) are noise for a
             # user: task failures reach the records. The dashboard takes a free port.

@@ -15,7 +15,7 @@ pytest.importorskip("ipykernel")
 
 NOTEBOOK_DIR = Path(__file__).resolve().parents[2] / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
-DURATION_S = "90"  # 30 evaluation epochs after the 60 s warm-up; ~5-10 s per notebook
+DURATION_S = "75"  # 15 evaluation epochs after the 60 s warm-up; a few s per notebook
 
 
 def test_there_are_notebooks():

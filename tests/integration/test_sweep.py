@@ -252,7 +252,12 @@ def _free_port() -> int:
 
 
 @pytest.mark.parametrize("address", ["nonsense", "tcp://", "foo://host:8786", "unreachable"])
-def test_a_bad_or_unreachable_scheduler_exits_2_in_one_line(tmp_path, capsys, address):
+def test_a_bad_or_unreachable_scheduler_exits_2_in_one_line(tmp_path, capsys, monkeypatch,
+                                                            address):
+    import fgnav.sweep.cluster
+
+    # the same path as the 8 s default, waited for 2 s: nothing listens, so it never connects
+    monkeypatch.setattr(fgnav.sweep.cluster, "CONNECT_TIMEOUT_S", 2.0)
     if address == "unreachable":  # nothing listens there: refused until the connect timeout
         address = f"tcp://127.0.0.1:{_free_port()}"
     grid = tmp_path / "g.toml"
@@ -266,7 +271,7 @@ def test_a_bad_or_unreachable_scheduler_exits_2_in_one_line(tmp_path, capsys, ad
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fgnav sweep: error:"), err
     assert "scheduler" in lines[0] and repr(address) in lines[0]
-    assert elapsed_s < 20.0  # the connect timeout (8 s) plus the grid's checks
+    assert elapsed_s < 14.0  # the connect timeout (2 s here) plus the grid's checks
     assert not list((tmp_path / "out").glob("records/*.json"))
 
 
