@@ -20,7 +20,7 @@ SUBSET = ("tc:none,ekf:none,ekf:detect,ekf:rwgh,ekf:irwgh,isam2:flag,fixedlag:ir
 
 @pytest.fixture(scope="module")
 def log_file(tmp_path_factory):
-    ds = simulate(load_scenario("quick", duration_s=70.0, seed=5)).without_truth()
+    ds = simulate(load_scenario("quick", duration_s=62.0, seed=5)).without_truth()
     assert ds.truth is None and ds.scenario is None
     path = save_dataset(ds, tmp_path_factory.mktemp("log") / "log.npz")
     with np.load(path, allow_pickle=False) as z:
