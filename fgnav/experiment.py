@@ -69,14 +69,10 @@ def describe_dataset(ds: Dataset) -> str:
     return "\n".join(lines)
 
 
-def _rate_hz(t_s) -> float:
-    return round(1.0 / float(np.median(np.diff(t_s))), 6) if len(t_s) > 1 else float("nan")
-
-
 def shape_of_dataset(ds: Dataset) -> RunShape:
     """The :class:`~fgnav.pipelines.checks.RunShape` of a dataset."""
     return RunShape(n_wingmen=ds.n_wingmen, imu_rate_hz=ds.spec.imu_rate_hz,
-                    gnss_rate_hz=_rate_hz(ds.t_gnss_s), uwb_rate_hz=_rate_hz(ds.t_uwb_s))
+                    gnss_rate_hz=ds.gnss_rate_hz, uwb_rate_hz=ds.uwb_rate_hz)
 
 
 def shape_of_scenario(s: Scenario) -> RunShape:

@@ -58,8 +58,7 @@ def dataset_warnings(ds: Dataset) -> list[str]:
         if frozen:
             out.append(f"UAV {u}: pseudoranges frozen (the same value over >= {FROZEN_PR_EPOCHS}"
                        f" epochs) on {len(frozen)} satellite(s): {frozen[:8]}")
-    n_uwb = max(int(round(FROZEN_UWB_S / np.median(np.diff(ds.t_uwb_s)))), 2) \
-        if ds.t_uwb_s.size > 1 else 0
+    n_uwb = max(int(round(FROZEN_UWB_S * ds.uwb_rate_hz)), 2) if ds.t_uwb_s.size > 1 else 0
     if n_uwb:
         for w in range(ds.n_wingmen):
             run = _longest_repeat(ds.uwb_range_m[w])

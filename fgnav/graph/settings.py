@@ -8,8 +8,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
 from fgnav.measurements import Dataset
 
 __all__ = ["GraphSensorSettings", "sensor_settings"]
@@ -79,14 +77,6 @@ class GraphSensorSettings:
     init_att_sd_rad: tuple[float, float, float]
 
 
-def _rate_hz(t_s) -> float:
-    """Nominal rate [Hz] of an epoch series (its median step, rounded to 1 uHz)."""
-    t_s = np.asarray(t_s, dtype=float)
-    if t_s.size < 2:
-        return float("nan")
-    return round(1.0 / float(np.median(np.diff(t_s))), 6)
-
-
 def sensor_settings(ds: Dataset) -> GraphSensorSettings:
     """The sensor noise of ``ds`` (its :class:`~fgnav.measurements.SensorSpec`) and the
     nominal GNSS / UWB rates of its epochs."""
@@ -99,14 +89,14 @@ def sensor_settings(ds: Dataset) -> GraphSensorSettings:
         gyro_markov_tau_s=spec.imu_gyro_markov_tau_s,
         accel_markov_sd_m_s2=spec.imu_accel_markov_sd_mps2,
         accel_markov_tau_s=spec.imu_accel_markov_tau_s,
-        gnss_rate_hz=_rate_hz(ds.t_gnss_s),
+        gnss_rate_hz=ds.gnss_rate_hz,
         pr_sigma_m=spec.gnss_pr_sd_m,
         prr_sigma_mps=spec.gnss_prr_sd_mps,
         clock_bias_rpsd=spec.clock_bias_rpsd,
         clock_drift_rpsd=spec.clock_drift_rpsd,
         clock_bias_init_sd_s=spec.init_clock_bias_sd_s,
         clock_drift_init_sd_s_per_s=spec.init_clock_drift_sd_s_per_s,
-        uwb_rate_hz=_rate_hz(ds.t_uwb_s),
+        uwb_rate_hz=ds.uwb_rate_hz,
         uwb_sigma_m=spec.uwb_range_sd_m,
         init_pos_sd_m=spec.init_pos_sd_m,
         init_vel_sd_mps=spec.init_vel_sd_mps,

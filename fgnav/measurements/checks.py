@@ -25,6 +25,7 @@ from fgnav.measurements.contract import (
     OPTIONAL_TRUTH_ARRAYS,
     TRUTH_ARRAYS,
     SensorSpec,
+    nominal_rate_hz,
 )
 
 __all__ = ["check_dataset", "check_shapes", "check_provenance"]
@@ -184,9 +185,6 @@ def check_provenance(ds) -> None:
     if s is None:
         return
 
-    def rate(t) -> float:
-        return 1.0 / float(np.median(np.diff(t))) if t.size > 1 else float("nan")
-
     def differ(a: float, b: float) -> bool:
         return np.isfinite(a) and abs(a - b) > 1e-6 * max(abs(b), 1.0)
 
@@ -194,15 +192,16 @@ def check_provenance(ds) -> None:
     if s.n_uavs != ds.n_uavs:
         problems.append(f"swarm.wingmen = {s.swarm.wingmen} but the arrays hold"
                         f" {ds.n_wingmen} wingmen")
-    if differ(ds.spec.imu_rate_hz, s.imu.rate_hz) or differ(rate(ds.t_imu_s), s.imu.rate_hz):
+    imu_hz = nominal_rate_hz(ds.t_imu_s)
+    if differ(ds.spec.imu_rate_hz, s.imu.rate_hz) or differ(imu_hz, s.imu.rate_hz):
         problems.append(f"imu.rate_hz = {s.imu.rate_hz:g} but 't_imu_s' is sampled at"
-                        f" {rate(ds.t_imu_s):g} Hz")
-    if differ(rate(ds.t_gnss_s), s.gnss.rate_hz):
+                        f" {imu_hz:g} Hz")
+    if differ(ds.gnss_rate_hz, s.gnss.rate_hz):
         problems.append(f"gnss.rate_hz = {s.gnss.rate_hz:g} but 't_gnss_s' is at"
-                        f" {rate(ds.t_gnss_s):g} Hz")
-    if differ(rate(ds.t_uwb_s), s.uwb.rate_hz):
+                        f" {ds.gnss_rate_hz:g} Hz")
+    if differ(ds.uwb_rate_hz, s.uwb.rate_hz):
         problems.append(f"uwb.rate_hz = {s.uwb.rate_hz:g} but 't_uwb_s' is at"
-                        f" {rate(ds.t_uwb_s):g} Hz")
+                        f" {ds.uwb_rate_hz:g} Hz")
     span = float(ds.t_imu_s[-1] - ds.t_imu_s[0])
     if abs(span - s.duration_s) > 1.5 / s.imu.rate_hz:
         problems.append(f"duration_s = {s.duration_s:g} but the IMU samples span {span:g} s")

@@ -14,7 +14,7 @@ import numpy as np
 from fgnav.scenario import Scenario
 
 __all__ = ["MEASUREMENT_ARRAYS", "SPEC_FIELDS", "TRUTH_ARRAYS", "OPTIONAL_TRUTH_ARRAYS",
-           "FORMAT_VERSION", "SensorSpec", "Truth"]
+           "FORMAT_VERSION", "SensorSpec", "Truth", "nominal_rate_hz"]
 
 FORMAT_VERSION = 2
 """Version of the ``.npz`` layout written by :func:`fgnav.measurements.save_dataset`."""
@@ -91,6 +91,15 @@ TRUTH_ARRAYS: dict[str, tuple[str, str]] = {
 
 OPTIONAL_TRUTH_ARRAYS = ("truth_gnss_pr_error_m",)
 """Truth arrays a dataset with truth may lack (files written before they existed)."""
+
+
+def nominal_rate_hz(t_s) -> float:
+    """Nominal rate [Hz] of an epoch series: its median step, rounded to 1 uHz (NaN for fewer
+    than two epochs)."""
+    t_s = np.asarray(t_s, dtype=float)
+    if t_s.size < 2:
+        return float("nan")
+    return round(1.0 / float(np.median(np.diff(t_s))), 6)
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ from fgnav.measurements.contract import (
     TRUTH_ARRAYS,
     SensorSpec,
     Truth,
+    nominal_rate_hz,
 )
 from fgnav.scenario import Scenario
 
@@ -103,6 +104,16 @@ class Dataset:
     def uwb_imu_index(self) -> np.ndarray:
         """IMU sample index of each UWB epoch, shape (M,)."""
         return np.rint((self.t_uwb_s - self.t_imu_s[0]) / self.dt_imu).astype(np.int64)
+
+    @property
+    def gnss_rate_hz(self) -> float:
+        """Nominal GNSS epoch rate [Hz] (:func:`~fgnav.measurements.contract.nominal_rate_hz`)."""
+        return nominal_rate_hz(self.t_gnss_s)
+
+    @property
+    def uwb_rate_hz(self) -> float:
+        """Nominal UWB epoch rate [Hz]."""
+        return nominal_rate_hz(self.t_uwb_s)
 
     @property
     def gnss_visible(self) -> np.ndarray:
