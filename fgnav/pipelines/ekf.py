@@ -12,9 +12,10 @@ from fgnav.pipelines.base import PipelineResult, PipelineSpec, RunContext
 __all__ = ["ekf_specs"]
 
 
-def _rows(ctx: RunContext, name: str, h: NlosHandling, host, runtime_s: float, record=None):
+def _rows(ctx: RunContext, name: str, h: NlosHandling, host, runtime_s: float, record=None,
+          *, cooperative: bool = True):
     # a cooperative row stands for the host and the wingmen solutions it used; tc uses none
-    uavs = [host, *ctx.wingmen] if name != "tc:none" else [host]
+    uavs = [host, *ctx.wingmen] if cooperative else [host]
     return [PipelineResult(name=name, estimator=name.split(":")[0], nlos=h.name, mode="causal",
                            host=host, uavs=uavs, runtime_s=runtime_s,
                            reads_truth=h.reads_truth, record=record)]
@@ -23,7 +24,8 @@ def _rows(ctx: RunContext, name: str, h: NlosHandling, host, runtime_s: float, r
 def _run_tc(ctx: RunContext) -> list[PipelineResult]:
     t0 = time.perf_counter()
     host = run_tc(ctx.ds, 0, ctx.config.ekf)
-    return _rows(ctx, "tc:none", HANDLINGS["none"], host, time.perf_counter() - t0)
+    return _rows(ctx, "tc:none", HANDLINGS["none"], host, time.perf_counter() - t0,
+                 cooperative=False)
 
 
 def _cooperative(h: NlosHandling):
