@@ -6,7 +6,59 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Solution"]
+__all__ = ["Solution", "SharedCorrections"]
+
+
+@dataclass(frozen=True)
+class SharedCorrections:
+    """What a UAV's filter knows of its satellites' correlated pseudorange errors, at the GNSS
+    epochs that fall on rows of its :class:`Solution` (the state after that epoch's update).
+
+    The filter models satellite ``s``'s pseudorange as ``|r_sat - r_ant| + c dt + e_s + n``
+    (``e_s`` the correlated error, ``n`` white). Errors are ``true - estimate`` for position
+    and ``e`` alike.
+
+    Attributes
+    ----------
+    gnss_epoch : ndarray of int, shape (G,)
+        Dataset GNSS epoch indices (increasing).
+    row : ndarray of int, shape (G,)
+        The Solution row at each epoch.
+    sats : ndarray of int, shape (S,)
+        Dataset satellite column of each error state.
+    error_m : ndarray, shape (G, S)
+        Estimated correlated errors e [m].
+    cross_ecef_m2 : ndarray, shape (G, 3, S)
+        Covariance of the ECEF position error with the errors of e [m^2].
+    cov_m2 : ndarray, shape (G, S, S)
+        Covariance of the errors of e [m^2].
+    sd_m, tau_s : float
+        The filter's model of each e_s: first-order Gauss-Markov with steady-state 1-sigma
+        ``sd_m`` [m] and correlation time ``tau_s`` [s] (inf: a random constant), started at
+        N(0, sd_m^2).
+    """
+
+    gnss_epoch: np.ndarray
+    row: np.ndarray
+    sats: np.ndarray
+    error_m: np.ndarray
+    cross_ecef_m2: np.ndarray
+    cov_m2: np.ndarray
+    sd_m: float
+    tau_s: float
+
+    def __post_init__(self):
+        G, S = self.gnss_epoch.shape[0], self.sats.shape[0]
+        for name, shape in (("row", (G,)), ("error_m", (G, S)), ("cross_ecef_m2", (G, 3, S)),
+                            ("cov_m2", (G, S, S))):
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"SharedCorrections.{name} has shape"
+                                 f" {getattr(self, name).shape}, expected {shape}")
+
+    def at_epoch(self, e: int) -> int | None:
+        """Index into these arrays of dataset GNSS epoch ``e`` (None if it is not held)."""
+        i = int(np.searchsorted(self.gnss_epoch, e))
+        return i if i < self.gnss_epoch.size and self.gnss_epoch[i] == e else None
 
 
 @dataclass(frozen=True)
@@ -29,6 +81,9 @@ class Solution:
         ``"causal"`` (estimate of time k uses data up to k) or ``"smoothed"`` (uses all data).
     info : dict
         Estimator-specific diagnostics (counts, failures, timings); JSON-serialisable values.
+    corrections : SharedCorrections or None
+        The filter's pseudorange-error estimates and their covariance with the position, for
+        a filter with per-satellite error states (else None).
     """
 
     t: np.ndarray
@@ -38,6 +93,7 @@ class Solution:
     uav: int = 0
     mode: str = "causal"
     info: dict = field(default_factory=dict)
+    corrections: SharedCorrections | None = None
 
     def __post_init__(self):
         n = self.t.shape[0]

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fgnav import geodesy
-from fgnav.solution import Solution
+from fgnav.solution import SharedCorrections, Solution
 
 __all__ = ["FilterTrace", "UwbEpoch", "RangeProcessor", "raw_ranges"]
 
@@ -48,6 +48,9 @@ class FilterTrace:
     uav : int
     info : dict
         Counters and timings (JSON-serialisable).
+    corrections : SharedCorrections or None
+        The error states and their covariance with the position at the GNSS epochs on output
+        rows (the tightly coupled filter with error states; else None).
     """
 
     t: np.ndarray
@@ -65,6 +68,7 @@ class FilterTrace:
     P_diag: np.ndarray
     uav: int
     info: dict = field(default_factory=dict)
+    corrections: SharedCorrections | None = None
 
     @property
     def ecef(self) -> np.ndarray:
@@ -87,6 +91,7 @@ class FilterTrace:
             uav=self.uav,
             mode="causal",
             info=dict(self.info),
+            corrections=self.corrections,
         )
 
 

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fgnav import geodesy
 from fgnav.config import EkfConfig
 from fgnav.constants import C_M_PER_S
 from fgnav.ekf import kernels as _k
@@ -44,7 +45,7 @@ from fgnav.ekf.epoch import FilterTrace, RangeProcessor, UwbEpoch, raw_ranges
 from fgnav.ekf.noise import initial_covariance, process_noise
 from fgnav.measurements import Dataset
 from fgnav.rotations import quat_wxyz_to_dcm
-from fgnav.solution import Solution
+from fgnav.solution import SharedCorrections, Solution
 
 __all__ = [
     "EkfConfig",
@@ -80,6 +81,7 @@ class _Run:
     out_idx: np.ndarray
     out: tuple
     sat_cols: np.ndarray  # dataset satellite column of each column of sat_e / pr / prr
+    err_out: tuple  # at the GNSS epochs: output row (-1: none), P_pos,err, P_err,err
 
 
 def _cov_steps(ds: Dataset, cfg: EkfConfig) -> int:
@@ -171,6 +173,9 @@ def _setup(ds: Dataset, uav: int, cfg: EkfConfig) -> _Run:
         out_idx=np.ascontiguousarray(ds.uwb_imu_index, dtype=np.int64),
         out=out,
         sat_cols=cols,
+        err_out=(np.full(ds.gnss_imu_index.shape[0], -1, dtype=np.int64),
+                 np.zeros((ds.gnss_imu_index.shape[0], 3, n_err)),
+                 np.zeros((ds.gnss_imu_index.shape[0], n_err, n_err))),
     )
 
 
@@ -204,7 +209,23 @@ def _info(r: _Run, ds: Dataset, cfg: EkfConfig, runtime_s: float, kind: str) -> 
     return info
 
 
-def _trace(r: _Run, ds: Dataset, uav: int, info: dict) -> FilterTrace:
+def _corrections(r: _Run, cfg: EkfConfig) -> SharedCorrections | None:
+    """The error-state estimates and covariances at the GNSS epochs on output rows."""
+    rows, P_pe, P_ee = r.err_out
+    n_err = P_ee.shape[1]
+    held = np.flatnonzero(rows >= 0)
+    if n_err == 0 or held.size == 0:
+        return None
+    lla, clk = r.out[0], r.out[4]
+    m = rows[held]
+    J = geodesy.jacobian_ecef_wrt_lla(lla[m])
+    return SharedCorrections(gnss_epoch=held, row=m, sats=r.sat_cols[:n_err].copy(),
+                             error_m=clk[m, 2:].copy(), cross_ecef_m2=J @ P_pe[held],
+                             cov_m2=P_ee[held].copy(), sd_m=math.sqrt(r.prm[_k.PRM_VAR_E]),
+                             tau_s=float(cfg.gnss_error_tau_s))
+
+
+def _trace(r: _Run, ds: Dataset, uav: int, info: dict, cfg: EkfConfig) -> FilterTrace:
     lla, v, C, b, clk, P_pos, P_diag = r.out
     return FilterTrace(
         t=np.asarray(ds.t_uwb_s, dtype=float).copy(),
@@ -222,6 +243,7 @@ def _trace(r: _Run, ds: Dataset, uav: int, info: dict) -> FilterTrace:
         P_diag=P_diag,
         uav=uav,
         info=info,
+        corrections=_corrections(r, cfg),
     )
 
 
@@ -234,8 +256,8 @@ def trace_tc(ds: Dataset, uav: int, cfg: EkfConfig = EkfConfig()) -> FilterTrace
     r = _setup(ds, uav, cfg)
     t0 = time.perf_counter()
     _k.run_tc(r.lla, r.v_n, r.C_nb, r.bias, r.clk, r.P, r.gyro, r.accel, r.q_c, r.prm, r.counts,
-              r.gnss_idx, r.sat_e, r.sat_v, r.pr, r.prr, r.out_idx, *r.out)
-    return _trace(r, ds, uav, _info(r, ds, cfg, time.perf_counter() - t0, "tc"))
+              r.gnss_idx, r.sat_e, r.sat_v, r.pr, r.prr, r.out_idx, *r.out, *r.err_out)
+    return _trace(r, ds, uav, _info(r, ds, cfg, time.perf_counter() - t0, "tc"), cfg)
 
 
 def run_tc(ds: Dataset, uav: int, cfg: EkfConfig = EkfConfig()) -> Solution:
@@ -394,7 +416,7 @@ def trace_cooperative(
     info = _info(r, ds, cfg, time.perf_counter() - t0, "cooperative")
     info["range_processor_s"] = float(t_proc)
     info["range_processor"] = getattr(proc, "__name__", type(proc).__name__)
-    return _trace(r, ds, 0, info)
+    return _trace(r, ds, 0, info, cfg)
 
 
 def run_cooperative(

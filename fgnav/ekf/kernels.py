@@ -433,11 +433,17 @@ def advance(lla, v_n, C_nb, bias, clk, P, Pxc, Pcc, gyro, accel, q_c, prm, count
 
 @numba.njit(cache=True, nogil=True)
 def run_tc(lla, v_n, C_nb, bias, clk, P, gyro, accel, q_c, prm, counts, gnss_idx, sat_e, sat_v,
-           pr, prr, out_idx, out_lla, out_v, out_C, out_bias, out_clk, out_P_pos, out_P_diag):
+           pr, prr, out_idx, out_lla, out_v, out_C, out_bias, out_clk, out_P_pos, out_P_diag,
+           out_gnss_m, out_P_pe, out_P_ee):
     """Whole-run tightly coupled filter, recording the state after the updates at each sample
     ``out_idx[m]`` (increasing): ``out_lla`` (M, 3), ``out_v`` (M, 3), ``out_C`` (M, 3, 3),
     ``out_bias`` (M, 9), ``out_clk`` (M, 2 + S_e), the (lat, lon, h) covariance ``out_P_pos``
-    (M, 3, 3) and the diagonal of P ``out_P_diag`` (M, 20 + S_e)."""
+    (M, 3, 3) and the diagonal of P ``out_P_diag`` (M, 20 + S_e).
+
+    At a GNSS epoch e on an output sample (``gnss_idx[e] == out_idx[m]``) it also records
+    ``out_gnss_m[e] = m`` (left as is elsewhere), the covariance of the (lat, lon, h) error
+    with the pseudorange-error states ``out_P_pe[e]`` (3, S_e) and theirs ``out_P_ee[e]``
+    (S_e, S_e); with S_e = 0 these are empty."""
     Pxc = np.zeros((P.shape[0], 0))
     Pcc = np.zeros((0, 0))
     k = np.int64(0)  # not a literal: advance and propagate compile once for every caller
@@ -449,6 +455,14 @@ def run_tc(lla, v_n, C_nb, bias, clk, P, gyro, accel, q_c, prm, counts, gnss_idx
         k = km
         record(m, lla, v_n, C_nb, bias, clk, P, out_lla, out_v, out_C, out_bias, out_clk,
                out_P_pos, out_P_diag)
+        if g > 0 and gnss_idx[g - 1] == km:
+            out_gnss_m[g - 1] = m
+            n_e = out_P_ee.shape[1]
+            for i in range(n_e):
+                for r in range(3):
+                    out_P_pe[g - 1, r, i] = P[_m._I_POS + r, _m.GNSS_ERR0 + i]
+                for j in range(n_e):
+                    out_P_ee[g - 1, i, j] = P[_m.GNSS_ERR0 + i, _m.GNSS_ERR0 + j]
 
 
 @numba.njit(cache=True)

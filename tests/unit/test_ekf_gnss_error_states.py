@@ -10,6 +10,8 @@ import pytest
 from fgnav.config import EkfConfig, EstimatorConfig, ScenarioError
 from fgnav.ekf import model as M
 from fgnav.ekf import trace_tc
+from fgnav.scenario import load_scenario
+from fgnav.sim.simulate import simulate
 
 
 def _random_cov(n, rng):
@@ -100,3 +102,28 @@ def test_default_filter_has_no_error_states(biased_ds):
     ds, _ = biased_ds
     tr = trace_tc(ds, 0, EkfConfig())
     assert tr.gnss_error_m.shape == (tr.t.size, 0) and tr.P_diag.shape[1] == M.N_STATES
+
+
+def test_filter_shares_its_error_estimates_and_their_covariance_with_the_position():
+    """``Solution.corrections``: at every GNSS epoch on a UWB row, the error estimates of the
+    trace and a joint covariance of (ECEF position, errors) that is positive semi-definite.
+    Started at the scenario's metre-level initial error, the position error is mostly the
+    satellites' errors: the position covariance given them is below half the marginal one."""
+    ds = simulate(load_scenario("quick", ["swarm.wingmen=1", "uwb.nlos_links=0",
+                                          "gnss.error_model=realistic"], duration_s=30.0))
+    tr = trace_tc(ds, 1, EkfConfig(gnss_error_states=True))
+    sh = tr.solution().corrections
+    on_rows = np.flatnonzero(np.isin(ds.gnss_imu_index, ds.uwb_imu_index))
+    np.testing.assert_array_equal(sh.gnss_epoch, on_rows)  # every GNSS epoch on a UWB row
+    np.testing.assert_array_equal(ds.uwb_imu_index[sh.row], ds.gnss_imu_index[sh.gnss_epoch])
+    np.testing.assert_array_equal(sh.sats, tr.gnss_error_sats)
+    np.testing.assert_array_equal(sh.error_m, tr.gnss_error_m[sh.row])
+    for j in (1, sh.row.size // 2, sh.row.size - 1):
+        P = tr.cov_ecef[sh.row[j]]
+        joint = np.block([[P, sh.cross_ecef_m2[j]], [sh.cross_ecef_m2[j].T, sh.cov_m2[j]]])
+        assert np.linalg.eigvalsh(joint).min() > -1e-9 * np.abs(joint).max()
+        A = np.linalg.solve(sh.cov_m2[j], sh.cross_ecef_m2[j].T).T
+        cond = P - A @ sh.cross_ecef_m2[j].T
+        assert np.trace(cond) < 0.5 * np.trace(P)  # the errors explain most of it
+        assert np.linalg.eigvalsh(cond).min() > 0.0
+    assert trace_tc(ds, 1, EkfConfig()).solution().corrections is None
