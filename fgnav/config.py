@@ -269,6 +269,11 @@ class GraphSection(GnssErrorStateKeys):
     imu_bias_model: str = config_field(
         "random-walk", "IMU biases: CombinedImuFactor random walks, or ImuFactor with the"
         " accelerometer's Gauss-Markov transition", choices=("random-walk", "gauss-markov"))
+    wingman_corrections: bool = config_field(
+        True, "host-centric graph with gnss_error_states: a wingman whose filter shares its"
+        " pseudorange-error estimates enters conditioned on the graph's corrections of its"
+        " satellites (false: as an error chain independent of them)")
+
     def __post_init__(self):
         _check_instance(self, "graph.")
 

@@ -286,6 +286,8 @@ class FixedLagBackend(_SolverReads):
             return f
 
         graph = collect(store, window, k, drop_measurements, replace=restart)
+        for f in store.carried_information.get(window[0], []):  # the chains start there
+            graph.add(f)
         keys = graph.keyVector()
         stamps = {key: self.timestamps[key] for key in keys if key in self.timestamps}
         self.solver.update(graph, subset_values(store.values, keys), stamps)

@@ -27,12 +27,13 @@ import math
 from dataclasses import dataclass
 
 import gtsam
+import numpy as np
 
 from fgnav.graph import keys as K
 from fgnav.graph import model
 
 __all__ = ["GnssErrorModel", "gnss_error_model", "pseudorange_factor", "chain_start_prior",
-           "chain_link"]
+           "chain_link", "error_information", "carried_information", "information_factor"]
 
 
 @dataclass(frozen=True)
@@ -98,3 +99,61 @@ def chain_link(sat: int, k_prev: int, k: int, em: GnssErrorModel, lin: gtsam.Val
         sd = max(em.sd_m * math.sqrt(1.0 - phi * phi), 1e-6)
     return model.linear_clock_factor([K.gnss_error_key(sat, k_prev), K.gnss_error_key(sat, k)],
                                      [-phi, 1.0], sd, lin)
+
+
+def error_information(err_m, cov_m2, prev_err_m, prev_cov_m2, sd_m: float, phi: float):
+    """What a filter learnt about its satellites' correlated errors e between two epochs:
+    the information increment ``(Y, y)`` of its marginal on e, for a factor on e of cost
+    ``e^T Y e / 2 - y^T e``.
+
+    ``err_m`` (n,), ``cov_m2`` (n, n): the filter's estimate and covariance of e now;
+    ``prev_err_m``, ``prev_cov_m2``: at its previous epoch (None: its start, N(0, sd^2 I));
+    ``sd_m`` [m], ``phi`` = exp(-dt / tau): its Gauss-Markov model of e over the interval.
+    The filter's prediction of e is that model alone (e is independent of its other states
+    between updates), P^- = phi^2 P_prev + (1 - phi^2) sd^2 I, so
+    Y = P^-1 - (P^-)^-1 >= 0 and y = P^-1 e_hat - (P^-)^-1 phi e_hat_prev: exactly the
+    information its updates added. A chain with the same model that receives every increment
+    has the filter's marginal on e at each epoch (its forward pass is the filter's).
+    """
+    I_now = np.linalg.inv(0.5 * (cov_m2 + cov_m2.T))
+    I_pred, i_pred = _predicted_information(len(err_m), prev_err_m, prev_cov_m2, sd_m, phi)
+    return I_now - I_pred, I_now @ err_m - i_pred
+
+
+def carried_information(n: int, prev_err_m, prev_cov_m2, sd_m: float, phi: float):
+    """What the filter knew of the errors before the epoch of :func:`error_information`, beyond
+    its start N(0, sd^2 I): ``(Y, y)`` of (P^-)^-1 - I / sd^2 (zero without a previous
+    epoch). With it a chain that starts anew at that epoch receives the filter's marginal."""
+    I_pred, i_pred = _predicted_information(n, prev_err_m, prev_cov_m2, sd_m, phi)
+    return I_pred - np.eye(n) / sd_m**2, i_pred
+
+
+def _predicted_information(n, prev_err_m, prev_cov_m2, sd_m, phi):
+    """Information matrix and vector of the filter's prediction N(phi e_prev, P^-)."""
+    if prev_cov_m2 is None:
+        return np.eye(n) / sd_m**2, np.zeros(n)
+    P_pred = phi**2 * prev_cov_m2 + (1.0 - phi**2) * sd_m**2 * np.eye(n)
+    I_pred = np.linalg.inv(0.5 * (P_pred + P_pred.T))
+    return I_pred, I_pred @ (phi * np.asarray(prev_err_m))
+
+
+def information_factor(g_keys, Y, y, rel_floor: float = 1e-9):
+    """A linear factor on the corrections g = -e (``g_keys``) with the information ``(Y, y)``
+    on e of :func:`error_information`: cost g^T Y g / 2 + y^T g, as whitened rows
+    sqrt(lambda) u^T over the eigenvectors u of Y with lambda > ``rel_floor`` max(lambda)
+    (the directions the filter learnt nothing about are left out; a negative round-off
+    eigenvalue too). None when no direction is left."""
+    lam, U = np.linalg.eigh(0.5 * (Y + Y.T))
+    keep = lam > max(rel_floor * float(lam.max(initial=0.0)), 0.0)
+    if not keep.any():
+        return None
+    s, U = np.sqrt(lam[keep]), U[:, keep]
+    W = s[:, None] * U.T
+    b = -(U.T @ y) / s
+    lin = gtsam.Values()
+    for k in g_keys:
+        lin.insert(k, 0.0)
+    terms = [(k, W[:, j : j + 1]) for j, k in enumerate(g_keys)]
+    jf = gtsam.JacobianFactor(gtsam.GaussianConditional(terms, 1, b,
+                                                        gtsam.noiseModel.Unit.Create(W.shape[0])))
+    return gtsam.LinearContainerFactor(jf, lin)

@@ -27,18 +27,75 @@ from fgnav.graph import keys as K
 from fgnav.graph import model
 from fgnav.graph.config import RANGE_VAR_FLOOR_M2
 
-__all__ = ["ChainEnd", "WingmanPoint", "wingman_point", "wing_arc_end", "link_ranges",
-           "merge_gaussian", "RangeNoise", "range_factor"]
+__all__ = ["Conditioning", "conditioning", "ChainEnd", "WingmanPoint", "wingman_point",
+           "wing_arc_end", "link_ranges", "merge_gaussian", "RangeNoise", "range_factor"]
+
+
+@dataclass(frozen=True)
+class Conditioning:
+    """A wingman's shared solution conditioned on the graph's pseudorange corrections.
+
+    The wingman's filter shares, beside its position p and covariance P, its estimates e_hat
+    of the correlated errors e of its tracked satellites T and their covariances; then
+    p_true = p + A (e - e_hat) + eps with A = P_pe P_ee^-1 and eps ~ N(0, P - A P_ep). The
+    graph's correction g(s,k) is -e_s, so in the tangent frame the point satisfies
+    l + A_t g_T - m_t = eps_t with m_t the tangent image of p - A e_hat and A_t = R_et^T A.
+
+    Attributes
+    ----------
+    g_keys : list of int
+        g(s, k) of the satellites T.
+    A_t : ndarray, shape (3, len(g_keys))
+        Tangent-frame gains [m/m].
+    m_t : ndarray, shape (3,)
+        Conditional mean at g = 0 [m], tangent frame.
+    cov_e : ndarray, shape (3, 3)
+        Conditional ECEF covariance P - A P_ep [m^2].
+    """
+
+    g_keys: list
+    A_t: np.ndarray
+    m_t: np.ndarray
+    cov_e: np.ndarray
+
+
+def conditioning(p_e, cov_e, error_m, cross_ecef_m2, cov_err_m2, g_keys,
+                 frame) -> Conditioning | None:
+    """The :class:`Conditioning` of a shared solution on the satellites it tracks.
+
+    ``p_e`` (3,), ``cov_e`` (3, 3): shared ECEF position [m] and covariance [m^2];
+    ``error_m`` (n,), ``cross_ecef_m2`` (3, n), ``cov_err_m2`` (n, n): the filter's error
+    estimates of its n tracked satellites, their covariance with the position and theirs
+    (:class:`fgnav.solution.SharedCorrections`); ``g_keys`` (n): the graph's corrections of
+    those satellites; ``frame``: the graph's :class:`.model.TangentFrame`. None when the
+    inputs are not finite or the conditional covariance is not positive definite.
+    """
+    P_ee = 0.5 * (cov_err_m2 + cov_err_m2.T)
+    if not (np.all(np.isfinite(P_ee)) and np.all(np.isfinite(cross_ecef_m2))
+            and np.all(np.isfinite(error_m))):
+        return None
+    try:
+        A = np.linalg.solve(P_ee, cross_ecef_m2.T).T  # P_pe P_ee^-1
+    except np.linalg.LinAlgError:
+        return None
+    C = cov_e - A @ cross_ecef_m2.T
+    C = 0.5 * (C + C.T)
+    if not np.all(np.linalg.eigvalsh(C) > 0.0):
+        return None
+    R_et = frame.R_et
+    return Conditioning(list(g_keys), R_et.T @ A, frame.to_t(p_e - A @ error_m), C)
 
 
 @dataclass(frozen=True)
 class ChainEnd:
-    """The newest point of a wingman's error chain: keyframe ``k``, shared tangent position
-    ``p_t_m`` (3,) [m] and ``L_inv`` (3, 3), the inverse of the covariance square root."""
+    """The newest point of a wingman's error chain: keyframe ``k``, its mean ``p_t_m`` (3,)
+    [m] (tangent frame; with ``cond``, the conditional mean at g = 0), ``L_inv`` (3, 3), the
+    inverse of its covariance square root, and ``cond``, its :class:`Conditioning` or None."""
 
     k: int
     p_t_m: np.ndarray
     L_inv: np.ndarray
+    cond: Conditioning | None = None
 
 
 @dataclass(frozen=True)
@@ -70,7 +127,8 @@ class WingmanPoint:
 
 def wingman_point(w_uav: int, k: int, p_w_t, cov_e, prev: ChainEnd | None, *,
                   R_et: np.ndarray, kf_dt_s: float, tau_s: float, max_gap_kf: int,
-                  with_start_prior: bool = False) -> WingmanPoint | None:
+                  with_start_prior: bool = False,
+                  cond: Conditioning | None = None) -> WingmanPoint | None:
     """The position variable l(w, k) of wingman ``w_uav`` with its factor.
 
     ``p_w_t`` (3,): the wingman's shared position in the tangent frame [m]; ``cov_e`` (3, 3):
@@ -86,10 +144,17 @@ def wingman_point(w_uav: int, k: int, p_w_t, cov_e, prev: ChainEnd | None, *,
     marginal of every point is the shared P_k. A chain starts with the prior N(p_w, P_w) when
     there is no previous point or the gap n exceeds ``max_gap_kf``.
 
+    With ``cond`` (:func:`conditioning`) the error is taken relative to the graph's
+    corrections: e_k = l_k + A_t g_T - m_t with ``cond.cov_e`` in place of ``cov_e``, and the
+    prior and the links are linear factors on l and the g keys
+    (:func:`.model.conditional_wingman_factor`); a chain may mix such points with plain ones.
+
     Returns None (no point) when ``p_w_t`` or ``cov_e`` is not finite or ``cov_e`` is not
     positive definite.
     """
     lk = K.point_key(w_uav, k)
+    if cond is not None:
+        cov_e = cond.cov_e
     cov_e = np.asarray(cov_e, dtype=float) + np.eye(3) * 1e-8
     if not (np.all(np.isfinite(p_w_t)) and np.all(np.isfinite(cov_e))):
         return None
@@ -99,16 +164,29 @@ def wingman_point(w_uav: int, k: int, p_w_t, cov_e, prev: ChainEnd | None, *,
         return None
     L_inv = np.linalg.inv(L_t)
 
+    mean_t = p_w_t if cond is None else cond.m_t
+    end = ChainEnd(k, mean_t, L_inv, cond)
+    here = model.ChainTerm(lk, L_inv, mean_t, cond.g_keys if cond else [],
+                           cond.A_t if cond else np.zeros((3, 0)))
+
     def prior():
-        return gtsam.PriorFactorPoint3(lk, p_w_t,
-                                       gtsam.noiseModel.Gaussian.Covariance(L_t @ L_t.T))
+        if cond is None:
+            return gtsam.PriorFactorPoint3(lk, p_w_t,
+                                           gtsam.noiseModel.Gaussian.Covariance(L_t @ L_t.T))
+        return model.conditional_wingman_factor(None, here, 0.0)
 
     gap = k - prev.k if prev is not None else 0
-    end = ChainEnd(k, p_w_t, L_inv)
     if tau_s > 0 and 1 <= gap <= max_gap_kf:
         phi = float(np.exp(-gap * kf_dt_s / tau_s))
-        link = model.wingman_error_factor(K.point_key(w_uav, prev.k), lk, prev.p_t_m, p_w_t,
-                                          prev.L_inv, L_inv, phi)
+        key_prev = K.point_key(w_uav, prev.k)
+        if cond is None and prev.cond is None:
+            link = model.wingman_error_factor(key_prev, lk, prev.p_t_m, p_w_t, prev.L_inv,
+                                              L_inv, phi)
+        else:
+            c = prev.cond
+            before = model.ChainTerm(key_prev, prev.L_inv, prev.p_t_m, c.g_keys if c else [],
+                                     c.A_t if c else np.zeros((3, 0)))
+            link = model.conditional_wingman_factor(before, here, phi)
         return WingmanPoint(lk, p_w_t, link, "wingman chain", end,
                             prior() if with_start_prior else None)
     return WingmanPoint(lk, p_w_t, prior(), "wingman", end, None)

@@ -8,6 +8,8 @@ transition factors last, linearised at the stored initial guesses.
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 
@@ -125,6 +127,16 @@ class KeyframeBuilder:
         # Wingmen's shared positions in the tangent frame, once.
         self.wing_t = (None if wingmen is None
                        else [frame.to_t(w.ecef) for w in wingmen])
+        # Host-centric graph with corrections: the wingmen that share theirs are conditioned
+        # on the graph's corrections of their satellites, which therefore get variables too.
+        self.cond_wingmen = []
+        if (mode == "host" and wingmen is not None and cfg.gnss_error_states
+                and cfg.wingman_corrections):
+            self.cond_wingmen = [i for i, w in enumerate(wingmen) if w.corrections is not None]
+        self.err_uavs = list(uavs) + [i + 1 for i in self.cond_wingmen]
+        self.n_wingman_conditioned = 0
+        self.n_wingman_information = 0
+        self.share_prev: dict[int, int] = {}  # wingman -> index of its last share used
         self.est = {}
         self.est_prev_clk = {}
         self.chains: dict[int, FU.ChainEnd] = {}  # wingman uav -> end of its error chain
@@ -145,8 +157,11 @@ class KeyframeBuilder:
                 keys.append(K.clock_back_key(u, a))
             elif a >= 1:
                 keys.append(K.clock_key(u, a - 1))
-        keys += [K.point_key(w, end.k) for w, end in self.chains.items()
-                 if a - self.max_gap_kf <= end.k <= a]
+        for w, end in self.chains.items():
+            if a - self.max_gap_kf <= end.k <= a:
+                keys.append(K.point_key(w, end.k))
+                if end.cond is not None:
+                    keys += end.cond.g_keys
         keys += [K.gnss_error_key(s, kk) for s, kk in self.gnss_err_last.items()
                  if 0 <= a - kk < self.gnss_step or 0 <= a - kk <= self.max_gap_kf]
         return keys
@@ -229,6 +244,7 @@ class KeyframeBuilder:
                                            error_model=self.gnss_err):
                 add(f, kind)
         err_links = self._gnss_error_variables(k, add, vals)
+        self._wingman_information(k, add)
         if k > 0 and not self.drift_clock:
             self.est_prev_clk = {u: self.est[u][3] for u in self.uavs}
         else:
@@ -260,7 +276,7 @@ class KeyframeBuilder:
         e = self.layout.kf_gnss[k]
         if self.gnss_err is None or e is None:
             return []
-        tracked = np.isfinite(self.ds.gnss_pr_m[self.uavs, e]).any(axis=0)
+        tracked = np.isfinite(self.ds.gnss_pr_m[self.err_uavs, e]).any(axis=0)
         links = []
         for s in np.flatnonzero(tracked).tolist():
             k_prev = self.gnss_err_last.get(s)
@@ -276,11 +292,75 @@ class KeyframeBuilder:
             self.gnss_err_last[s] = k
         return links
 
-    def _wingman_point(self, w_uav, k, p_w_t, cov_e, add, vals):
+    def _wingman_information(self, k: int, add) -> None:
+        """At a GNSS keyframe, what each wingman sharing its corrections learnt about the
+        errors of the satellites with a correction here since its last share used
+        (:func:`.factors_gnss_error.error_information`), as a factor on those corrections."""
+        e = self.layout.kf_gnss[k]
+        if e is None:
+            return
+        for i in self.cond_wingmen:
+            w = self.wingmen[i]
+            sh = w.corrections
+            j = sh.at_epoch(e)
+            if j is None:
+                continue
+            T = [c for c, s in enumerate(sh.sats.tolist()) if self.gnss_err_last.get(s) == k]
+            if not T:
+                continue
+            jp = self.share_prev.get(i)
+            ix = np.ix_(T, T)
+            if jp is None:
+                prev_e, prev_P, phi = None, None, 0.0
+            else:
+                dt = float(w.t[sh.row[j]] - w.t[sh.row[jp]])
+                phi = 1.0 if math.isinf(sh.tau_s) else math.exp(-dt / sh.tau_s)
+                prev_e, prev_P = sh.error_m[jp, T], sh.cov_m2[jp][ix]
+            g_keys = [K.gnss_error_key(int(sh.sats[c]), k) for c in T]
+            try:
+                Y, y = FGE.error_information(sh.error_m[j, T], sh.cov_m2[j][ix], prev_e, prev_P,
+                                             sh.sd_m, phi)
+                carried = (FGE.carried_information(len(T), prev_e, prev_P, sh.sd_m, phi)
+                           if self.keep_start_priors and jp is not None else None)
+            except np.linalg.LinAlgError:
+                continue  # a singular share: this wingman adds nothing here
+            self.share_prev[i] = j
+            f = FGE.information_factor(g_keys, Y, y)
+            if f is not None:
+                add(f, "wingman corrections")
+                self.n_wingman_information += 1
+            if carried is not None:  # in case a rebuild's window starts the chains here
+                fc = FGE.information_factor(g_keys, *carried)
+                if fc is not None:
+                    self.store.carried_information.setdefault(k, []).append(fc)
+
+    def _conditioning(self, i: int, k: int, m_k: int) -> FU.Conditioning | None:
+        """Wingman ``i``'s shared solution at keyframe ``k`` (UWB epoch ``m_k``) conditioned
+        on the graph's corrections of the satellites it tracks there; None if it shares no
+        corrections at that GNSS epoch (or the keyframe has none)."""
+        e = self.layout.kf_gnss[k]
+        if i not in self.cond_wingmen or e is None:
+            return None
+        w = self.wingmen[i]
+        sh = w.corrections
+        j = sh.at_epoch(e)
+        if j is None or sh.row[j] != m_k:
+            return None
+        T = np.flatnonzero(np.isfinite(self.ds.gnss_pr_m[i + 1, e, sh.sats]))
+        if T.size == 0:
+            return None
+        c = FU.conditioning(w.ecef[m_k], w.cov_ecef[m_k], sh.error_m[j, T],
+                            sh.cross_ecef_m2[j][:, T], sh.cov_m2[j][np.ix_(T, T)],
+                            [K.gnss_error_key(int(s), k) for s in sh.sats[T]], self.frame)
+        if c is not None:
+            self.n_wingman_conditioned += 1
+        return c
+
+    def _wingman_point(self, w_uav, k, p_w_t, cov_e, add, vals, cond=None):
         wp = FU.wingman_point(w_uav, k, p_w_t, cov_e, self.chains.get(w_uav),
                               R_et=self.frame.R_et, kf_dt_s=self.kf_dt_s,
                               tau_s=self.cfg.wingman_error_tau_s, max_gap_kf=self.max_gap_kf,
-                              with_start_prior=self.keep_start_priors)
+                              with_start_prior=self.keep_start_priors, cond=cond)
         if wp is None:
             self.n_wingman_invalid += 1
             return None
@@ -308,7 +388,8 @@ class KeyframeBuilder:
                 if m_k >= lay.uwb_idx.size or lay.uwb_idx[m_k] != ik:
                     continue  # no shared wingman solution at this keyframe
                 other_key = self._wingman_point(w_uav, k, wt[m_k],
-                                                self.wingmen[i].cov_ecef[m_k], add, vals)
+                                                self.wingmen[i].cov_ecef[m_k], add, vals,
+                                                self._conditioning(i, k, m_k))
                 if other_key is None:
                     continue  # no usable shared solution (counted in info)
                 p_w_fold = FU.wing_arc_end(wt, m_k, k, lay.kf_idx, lay.uwb_idx)

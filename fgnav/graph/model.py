@@ -29,10 +29,10 @@ from fgnav.constants import C_M_PER_S, OMEGA_IE_RAD_PER_S
 from fgnav.graph.settings import GraphSensorSettings
 from fgnav.rotations import quat_wxyz_to_dcm
 
-__all__ = ["TangentFrame", "imu_params", "bias_prior_sigmas", "range_noise", "KERNELS",
-           "sagnac_m", "sagnac_rate_mps", "clock_second_difference_sd_s", "doppler_sigma_mps",
-           "linear_clock_factor", "clock_process_noise", "clock_state_matrix",
-           "clock_gaussian_factor"]
+__all__ = ["TangentFrame", "ChainTerm", "conditional_wingman_factor", "imu_params",
+           "bias_prior_sigmas", "range_noise", "KERNELS", "sagnac_m", "sagnac_rate_mps",
+           "clock_second_difference_sd_s", "doppler_sigma_mps", "linear_clock_factor",
+           "clock_process_noise", "clock_state_matrix", "clock_gaussian_factor"]
 
 
 @dataclass(frozen=True)
@@ -168,6 +168,48 @@ def wingman_error_factor(key_prev, key, p_prev, p, L_inv_prev, L_inv, phi: float
     jf = gtsam.JacobianFactor(key_prev, A1, key, A2, A2 @ p + A1 @ p_prev,
                               gtsam.noiseModel.Unit.Create(3))
     return gtsam.LinearContainerFactor(jf, lin)
+
+
+@dataclass(frozen=True)
+class ChainTerm:
+    """One point of a wingman's error chain in linear form: the normalised error
+    z = L^-1 (l + A_t g - m) of point ``key`` with ``L_inv`` (3, 3), the corrections
+    ``g_keys`` (n) with gains ``A_t`` (3, n) (n = 0: a plain point) and the mean ``m`` (3,)."""
+
+    key: int
+    L_inv: np.ndarray
+    m: np.ndarray
+    g_keys: list
+    A_t: np.ndarray
+
+
+def conditional_wingman_factor(prev: ChainTerm | None, here: ChainTerm, phi: float):
+    """Linear factor of a wingman's error chain whose points may be conditioned on
+    pseudorange corrections (:class:`.factors_uwb.Conditioning`).
+
+    Whitened residual ``(z_k - phi z_{k-n}) / sqrt(1 - phi^2)`` with z = L^-1 (l + A_t g - m)
+    (:class:`ChainTerm`); ``prev = None``: the chain's start, residual z_k (phi ignored). The
+    factor's keys are l_{k-n} (if any), l_k, then the corrections, as for
+    :func:`wingman_error_factor`; the rows are rotated so that the block of l_k is upper
+    triangular (the cost is unchanged). A ``LinearContainerFactor`` at 0 (exact: the factor
+    is linear).
+    """
+    sq = 1.0 if prev is None else math.sqrt(max(1.0 - phi**2, 1e-12))
+    blocks = ([] if prev is None else [(prev, -phi / sq)]) + [(here, 1.0 / sq)]
+    points, corrections, d = [], [], np.zeros(3)
+    for t, w in blocks:
+        Li = w * np.asarray(t.L_inv)
+        points.append((t.key, Li))
+        G = Li @ t.A_t
+        corrections += [(gk, G[:, j : j + 1]) for j, gk in enumerate(t.g_keys)]
+        d += Li @ t.m
+    Q, _ = np.linalg.qr(points[-1][1])
+    terms = [(key, Q.T @ A) for key, A in points + corrections]
+    lin = gtsam.Values()
+    for key, A in terms:
+        lin.insert(key, np.zeros(3) if A.shape[1] == 3 else 0.0)
+    gc = gtsam.GaussianConditional(terms, 1, Q.T @ d, gtsam.noiseModel.Unit.Create(3))
+    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(gc), lin)
 
 
 def bias_prior_sigmas(sensors: GraphSensorSettings) -> np.ndarray:

@@ -207,6 +207,8 @@ def run_graph(ds: Dataset, cfg: GraphConfig, mode: str, *, wingmen: list[Solutio
         "factors": int(builder.n_factors),
         "uwb_samples": int(builder.n_uwb_samples),
         "wingman_solutions_invalid": int(builder.n_wingman_invalid),
+        "wingman_points_conditioned": int(builder.n_wingman_conditioned),
+        "wingman_correction_factors": int(builder.n_wingman_information),
         "runtime_s": runtime,
         "update_ms_mean": 1e3 * float(np.mean(t_update)),
         "update_ms_p95": 1e3 * float(np.percentile(t_update, 95)),

@@ -27,6 +27,10 @@ class FactorStore:
     chain_start_prior : dict
         Chained wingman point or pseudorange-correction key -> the prior it would start a
         chain with (kept only for back-ends whose window may cut a chain).
+    carried_information : dict
+        Keyframe -> factors on its corrections with what the wingmen sharing theirs knew
+        before it (:func:`.factors_gnss_error.carried_information`), for a rebuild whose window
+        starts the correction chains there (kept with ``chain_start_prior``).
     """
 
     def __init__(self, t_kf: np.ndarray):
@@ -34,6 +38,7 @@ class FactorStore:
         self.factors_by_kf: list[list | None] = []
         self.values = gtsam.Values()
         self.chain_start_prior: dict = {}
+        self.carried_information: dict = {}
 
     def append(self, graph: gtsam.NonlinearFactorGraph, kinds: list[str]) -> None:
         """Record the next keyframe's factors (``graph``) with their kinds."""
@@ -52,6 +57,7 @@ class FactorStore:
         for key in [key for key in self.chain_start_prior
                     if gtsam.LabeledSymbol(key).index() == k]:
             del self.chain_start_prior[key]
+        self.carried_information.pop(k, None)
 
     def forget_before(self, k: int) -> None:
         """Forget the initial guesses (not the chain-start priors) of variables of keyframes

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fgnav.config import EkfConfig
 from fgnav.ekf import run_cooperative, run_wingmen
 from fgnav.graph import keys as K
 from fgnav.graph.solver import GraphConfig, run_graph
@@ -53,6 +54,63 @@ def test_failure_rebuild_keeps_the_wingman_chains_anchored(solver):
     assert [f["kind"] for f in out.info["failures"]] == ["indeterminant"]
     d = np.linalg.norm(out.causal[0].ecef - ref.ecef, axis=-1)[ref.t >= 30.0]
     assert d[0] < 0.3 and d.max() < 1.5, (d[0], d.max())
+
+
+@pytest.fixture(scope="module")
+def realistic_ds():
+    """`quick` with realistic GNSS errors, 4 wingmen, host on 1 satellite, LOS, 60 s."""
+    return simulate(load_scenario("quick", ["uwb.nlos_links=0", "gnss.error_model=realistic",
+                                            "gnss.host_visible=1", "swarm.wingmen=4"],
+                                  duration_s=60.0, seed=2))
+
+
+def test_wingmen_sharing_corrections_enter_the_host_graph(realistic_ds):
+    """With error states in the wingmen's filters and the graph, every wingman point is
+    conditioned on the graph's corrections and every wingman adds its error information at
+    every GNSS keyframe; with ``wingman_corrections = false``, or wingmen without error
+    states, neither; the graph then has correction variables for the host's one satellite
+    only, and the wingmen's learnt corrections move the host."""
+    ds = realistic_ds
+    wing = run_wingmen(ds, EkfConfig(gnss_error_states=True))
+    assert all(w.corrections is not None for w in wing)
+    cfg = GraphConfig(gnss_error_states=True)
+    on = run_graph(ds, cfg, "host", wingmen=wing, ranges=ds.uwb_range_m)
+    n_kf = on.info["keyframes"]
+    assert on.info["wingman_points_conditioned"] == 4 * n_kf
+    assert on.info["wingman_correction_factors"] == 4 * n_kf
+    for wingmen, c in ((wing, GraphConfig(gnss_error_states=True, wingman_corrections=False)),
+                       (run_wingmen(ds), cfg)):
+        off = run_graph(ds, c, "host", wingmen=wingmen, ranges=ds.uwb_range_m)
+        assert off.info["wingman_points_conditioned"] == 0
+        assert off.info["wingman_correction_factors"] == 0
+    d = np.linalg.norm(on.causal[0].ecef - off.causal[0].ecef, axis=-1)
+    assert d[-1] > 0.1  # 10 cm
+
+
+@pytest.mark.parametrize("solver", ["fixedlag", "sliding"])
+def test_failure_rebuild_restarts_conditioned_wingman_chains(solver, realistic_ds):
+    """The rebuild after a forced failure at 30 s (fixed lag 5 s, window 10 s) with wingman
+    points conditioned on corrections and a 4 s range gap before it, which the fixed-lag
+    window cuts. The host sees one satellite, so its position rests on the wingmen's
+    corrections: a rebuild that kept only the increments of their information inside its
+    window moved the host by up to 17.9 m (measured). With what they knew before the window
+    it stays within 1.5 sigma of the run without failure and no more certain than it."""
+    ds = realistic_ds
+    wing = run_wingmen(ds, EkfConfig(gnss_error_states=True))
+    r = ds.uwb_range_m.copy()
+    r[0, (ds.t_uwb_s > 21) & (ds.t_uwb_s <= 25)] = np.nan
+    cfg = GraphConfig(solver=solver, fixed_lag_s=5.0, window_s=10.0, gnss_error_states=True)
+    ref = run_graph(ds, cfg, "host", wingmen=wing, ranges=r).causal[0]
+    out = run_graph(ds, cfg, "host", wingmen=wing, ranges=r,
+                    wrap_backend=lambda backend: _FailOnce(backend, 30))
+    assert [f["kind"] for f in out.info["failures"]] == ["indeterminant"]
+    assert out.info["wingman_points_conditioned"] > 0
+    after = ref.t >= 30.0
+    d = np.linalg.norm(out.causal[0].ecef - ref.ecef, axis=-1)[after]
+    sd = np.sqrt(np.trace(out.causal[0].cov_ecef, axis1=1, axis2=2))[after]
+    sd_ref = np.sqrt(np.trace(ref.cov_ecef, axis1=1, axis2=2))[after]
+    assert np.all(d < 1.5 * sd), np.max(d / sd)
+    assert np.all(sd > 0.95 * sd_ref)
 
 
 @pytest.mark.parametrize("hz", [0.5, 4.0])
