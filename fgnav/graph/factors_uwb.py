@@ -166,8 +166,7 @@ def wingman_point(w_uav: int, k: int, p_w_t, cov_e, prev: ChainEnd | None, *,
 
     mean_t = p_w_t if cond is None else cond.m_t
     end = ChainEnd(k, mean_t, L_inv, cond)
-    here = model.ChainTerm(lk, L_inv, mean_t, cond.g_keys if cond else [],
-                           cond.A_t if cond else np.zeros((3, 0)))
+    here = _chain_term(lk, L_inv, mean_t, cond)
 
     def prior():
         if cond is None:
@@ -183,13 +182,18 @@ def wingman_point(w_uav: int, k: int, p_w_t, cov_e, prev: ChainEnd | None, *,
             link = model.wingman_error_factor(key_prev, lk, prev.p_t_m, p_w_t, prev.L_inv,
                                               L_inv, phi)
         else:
-            c = prev.cond
-            before = model.ChainTerm(key_prev, prev.L_inv, prev.p_t_m, c.g_keys if c else [],
-                                     c.A_t if c else np.zeros((3, 0)))
+            before = _chain_term(key_prev, prev.L_inv, prev.p_t_m, prev.cond)
             link = model.conditional_wingman_factor(before, here, phi)
         return WingmanPoint(lk, p_w_t, link, "wingman chain", end,
                             prior() if with_start_prior else None)
     return WingmanPoint(lk, p_w_t, prior(), "wingman", end, None)
+
+
+def _chain_term(key, L_inv, mean_t, cond: Conditioning | None) -> model.ChainTerm:
+    """A chain point in linear form, with its corrections if it is conditioned."""
+    if cond is None:
+        return model.ChainTerm(key, L_inv, mean_t, [], np.zeros((3, 0)))
+    return model.ChainTerm(key, L_inv, mean_t, cond.g_keys, cond.A_t)
 
 
 def wing_arc_end(wt: np.ndarray, m_k: int, k: int, kf_idx: np.ndarray, uwb_idx: np.ndarray):
