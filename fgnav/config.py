@@ -273,6 +273,11 @@ class GraphSection(GnssErrorStateKeys):
         True, "host-centric graph with gnss_error_states: a wingman whose filter shares its"
         " pseudorange-error estimates enters conditioned on the graph's corrections of its"
         " satellites (false: as an error chain independent of them)")
+    wingman_information: str = config_field(
+        "independent", "how the wingmen's information on the pseudorange errors is fused"
+        " (with wingman_corrections): 'independent' (each counted in full) or 'intersection'"
+        " (covariance intersection, equal weights: consistent whatever their correlation)",
+        choices=("independent", "intersection"))
 
     def __post_init__(self):
         _check_instance(self, "graph.")

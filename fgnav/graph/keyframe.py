@@ -134,6 +134,11 @@ class KeyframeBuilder:
                 and cfg.wingman_corrections):
             self.cond_wingmen = [i for i, w in enumerate(wingmen) if w.corrections is not None]
         self.err_uavs = list(uavs) + [i + 1 for i in self.cond_wingmen]
+        # Covariance intersection of the wingmen's marginals on the errors, equal weights:
+        # each one's information increments scaled by 1 / W.
+        self.info_weight = (1.0 / len(self.cond_wingmen)
+                            if self.cond_wingmen and cfg.wingman_information == "intersection"
+                            else 1.0)
         self.n_wingman_conditioned = 0
         self.n_wingman_information = 0
         self.share_prev: dict[int, int] = {}  # wingman -> index of its last share used
@@ -295,7 +300,8 @@ class KeyframeBuilder:
     def _wingman_information(self, k: int, add) -> None:
         """At a GNSS keyframe, what each wingman sharing its corrections learnt about the
         errors of the satellites with a correction here since its last share used
-        (:func:`.factors_gnss_error.error_information`), as a factor on those corrections."""
+        (:func:`.factors_gnss_error.error_information`), as a factor on those corrections,
+        weighted by ``info_weight`` (``wingman_information``)."""
         e = self.layout.kf_gnss[k]
         if e is None:
             return
@@ -325,6 +331,9 @@ class KeyframeBuilder:
             except np.linalg.LinAlgError:
                 continue  # a singular share: this wingman adds nothing here
             self.share_prev[i] = j
+            Y, y = self.info_weight * Y, self.info_weight * y
+            if carried is not None:
+                carried = (self.info_weight * carried[0], self.info_weight * carried[1])
             f = FGE.information_factor(g_keys, Y, y)
             if f is not None:
                 add(f, "wingman corrections")

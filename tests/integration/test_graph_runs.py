@@ -85,6 +85,16 @@ def test_wingmen_sharing_corrections_enter_the_host_graph(realistic_ds):
         assert off.info["wingman_correction_factors"] == 0
     d = np.linalg.norm(on.causal[0].ecef - off.causal[0].ecef, axis=-1)
     assert d[-1] > 0.1  # 10 cm
+    # covariance intersection of the wingmen's information (weights 1 / 4): less information
+    # on the corrections, so a larger host covariance at every keyframe after the first
+    ci = run_graph(ds, GraphConfig(gnss_error_states=True, wingman_information="intersection"),
+                   "host", wingmen=wing, ranges=ds.uwb_range_m)
+    assert ci.info["wingman_correction_factors"] == 4 * n_kf
+
+    def trace(sol):
+        return np.trace(sol.cov_ecef, axis1=1, axis2=2)[1:]
+
+    assert np.all(trace(ci.causal[0]) > trace(on.causal[0]))
 
 
 @pytest.mark.parametrize("solver", ["fixedlag", "sliding"])
