@@ -274,10 +274,10 @@ class GraphSection(GnssErrorStateKeys):
         " pseudorange-error estimates enters conditioned on the graph's corrections of its"
         " satellites (false: as an error chain independent of them)")
     wingman_information: str = config_field(
-        "independent", "how the wingmen's information on the pseudorange errors is fused"
-        " (with wingman_corrections): 'independent' (each counted in full) or 'intersection'"
-        " (covariance intersection, equal weights: consistent whatever their correlation)",
-        choices=("independent", "intersection"))
+        "full", "how the wingmen's information on the pseudorange errors is fused (with"
+        " wingman_corrections): 'full' (each counted in full, as if independent) or"
+        " 'intersection' (covariance intersection, equal weights: consistent whatever their"
+        " correlation)", choices=("full", "intersection"))
 
     def __post_init__(self):
         _check_instance(self, "graph.")
