@@ -149,11 +149,5 @@ def information_factor(g_keys, Y, y, rel_floor: float = 1e-9):
         return None
     s, U = np.sqrt(lam[keep]), U[:, keep]
     W = s[:, None] * U.T
-    b = -(U.T @ y) / s
-    lin = gtsam.Values()
-    for k in g_keys:
-        lin.insert(k, 0.0)
-    terms = [(k, W[:, j : j + 1]) for j, k in enumerate(g_keys)]
-    jf = gtsam.JacobianFactor(gtsam.GaussianConditional(terms, 1, b,
-                                                        gtsam.noiseModel.Unit.Create(W.shape[0])))
-    return gtsam.LinearContainerFactor(jf, lin)
+    return model.linear_factor([(k, W[:, j : j + 1]) for j, k in enumerate(g_keys)],
+                               -(U.T @ y) / s)

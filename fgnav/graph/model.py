@@ -29,8 +29,9 @@ from fgnav.constants import C_M_PER_S, OMEGA_IE_RAD_PER_S
 from fgnav.graph.settings import GraphSensorSettings
 from fgnav.rotations import quat_wxyz_to_dcm
 
-__all__ = ["TangentFrame", "ChainTerm", "conditional_wingman_factor", "imu_params",
-           "bias_prior_sigmas", "range_noise", "KERNELS", "sagnac_m", "sagnac_rate_mps",
+__all__ = ["TangentFrame", "ChainTerm", "conditional_wingman_factor", "linear_factor",
+           "imu_params", "bias_prior_sigmas", "range_noise", "KERNELS", "sagnac_m",
+           "sagnac_rate_mps",
            "clock_second_difference_sd_s", "doppler_sigma_mps", "linear_clock_factor",
            "clock_process_noise", "clock_state_matrix", "clock_gaussian_factor"]
 
@@ -204,11 +205,22 @@ def conditional_wingman_factor(prev: ChainTerm | None, here: ChainTerm, phi: flo
         corrections += [(gk, G[:, j : j + 1]) for j, gk in enumerate(t.g_keys)]
         d += Li @ t.m
     Q, _ = np.linalg.qr(points[-1][1])
-    terms = [(key, Q.T @ A) for key, A in points + corrections]
+    return linear_factor([(key, Q.T @ A) for key, A in points + corrections], Q.T @ d)
+
+
+def linear_factor(terms, b):
+    """The whitened linear factor ``sum_i A_i x_i - b ~ N(0, I)`` on any number of vector
+    (Point3: 3 columns) or double (1 column) keys, ``terms = [(key, A_i), ...]``, in C++.
+
+    gtsam's Python ``JacobianFactor`` takes at most three keys; a ``GaussianConditional``
+    built from a term list takes any number and, converted to a ``JacobianFactor``, is the
+    same factor. Held in a ``LinearContainerFactor`` linearised at 0 (exact: it is linear).
+    """
     lin = gtsam.Values()
     for key, A in terms:
-        lin.insert(key, np.zeros(3) if A.shape[1] == 3 else 0.0)
-    gc = gtsam.GaussianConditional(terms, 1, Q.T @ d, gtsam.noiseModel.Unit.Create(3))
+        lin.insert(key, np.zeros(A.shape[1]) if A.shape[1] > 1 else 0.0)
+    gc = gtsam.GaussianConditional(terms, 1, np.asarray(b, dtype=float),
+                                   gtsam.noiseModel.Unit.Create(len(b)))
     return gtsam.LinearContainerFactor(gtsam.JacobianFactor(gc), lin)
 
 

@@ -78,12 +78,15 @@ def test_wingmen_sharing_corrections_enter_the_host_graph(realistic_ds):
     n_kf = on.info["keyframes"]
     assert on.info["wingman_points_conditioned"] == 4 * n_kf
     assert on.info["wingman_correction_factors"] == 4 * n_kf
-    for wingmen, c in ((wing, GraphConfig(gnss_error_states=True, wingman_corrections=False)),
-                       (run_wingmen(ds), cfg)):
-        off = run_graph(ds, c, "host", wingmen=wingmen, ranges=ds.uwb_range_m)
+    offs = [run_graph(ds, c, "host", wingmen=wingmen, ranges=ds.uwb_range_m)
+            for wingmen, c in ((wing, GraphConfig(gnss_error_states=True,
+                                                  wingman_corrections=False)),
+                               (run_wingmen(ds), cfg))]
+    for off in offs:
         assert off.info["wingman_points_conditioned"] == 0
         assert off.info["wingman_correction_factors"] == 0
-    d = np.linalg.norm(on.causal[0].ecef - off.causal[0].ecef, axis=-1)
+    # the same wingmen's solutions taken as independent chains: another host estimate
+    d = np.linalg.norm(on.causal[0].ecef - offs[0].causal[0].ecef, axis=-1)
     assert d[-1] > 0.1  # 10 cm
     # covariance intersection of the wingmen's information (weights 1 / 4): less information
     # on the corrections, so a larger host covariance at every keyframe after the first
