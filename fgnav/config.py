@@ -274,10 +274,10 @@ class GraphSection(GnssErrorStateKeys):
         " pseudorange-error estimates enters conditioned on the graph's corrections of its"
         " satellites (false: as an error chain independent of them)")
     wingman_information: str = config_field(
-        "full", "how the wingmen's information on the pseudorange errors is fused (with"
-        " wingman_corrections): 'full' (each counted in full, as if independent) or"
-        " 'intersection' (covariance intersection, equal weights: consistent whatever their"
-        " correlation)", choices=("full", "intersection"))
+        "intersection", "how the wingmen's information on the pseudorange errors is fused"
+        " (with wingman_corrections): 'intersection' (covariance intersection, equal weights:"
+        " consistent whatever their correlation) or 'full' (each counted in full, as if"
+        " independent)", choices=("intersection", "full"))
 
     def __post_init__(self):
         _check_instance(self, "graph.")

@@ -88,16 +88,17 @@ def test_wingmen_sharing_corrections_enter_the_host_graph(realistic_ds):
     # the same wingmen's solutions taken as independent chains: another host estimate
     d = np.linalg.norm(on.causal[0].ecef - offs[0].causal[0].ecef, axis=-1)
     assert d[-1] > 0.1  # 10 cm
-    # covariance intersection of the wingmen's information (weights 1 / 4): less information
-    # on the corrections, so a larger host covariance at every keyframe after the first
-    ci = run_graph(ds, GraphConfig(gnss_error_states=True, wingman_information="intersection"),
-                   "host", wingmen=wing, ranges=ds.uwb_range_m)
-    assert ci.info["wingman_correction_factors"] == 4 * n_kf
+    # the default fuses the wingmen's information by covariance intersection (weights 1 / 4);
+    # counting each in full gives more information on the corrections, so a smaller host
+    # covariance at every keyframe after the first
+    full = run_graph(ds, GraphConfig(gnss_error_states=True, wingman_information="full"),
+                     "host", wingmen=wing, ranges=ds.uwb_range_m)
+    assert full.info["wingman_correction_factors"] == 4 * n_kf
 
     def trace(sol):
         return np.trace(sol.cov_ecef, axis1=1, axis2=2)[1:]
 
-    assert np.all(trace(ci.causal[0]) > trace(on.causal[0]))
+    assert np.all(trace(full.causal[0]) < trace(on.causal[0]))
 
 
 @pytest.mark.parametrize("solver", ["fixedlag", "sliding"])
@@ -107,12 +108,17 @@ def test_failure_rebuild_restarts_conditioned_wingman_chains(solver, realistic_d
     window cuts. The host sees one satellite, so its position rests on the wingmen's
     corrections: a rebuild that kept only the increments of their information inside its
     window moved the host by up to 17.9 m (measured). With what they knew before the window
-    it stays within 1.5 sigma of the run without failure and no more certain than it."""
+    it stays within 1.5 sigma of the run without failure and no more certain than it.
+    The wingmen's information is counted in full here: the carried information is the same
+    under either fusion, and with covariance intersection this one-satellite host is so weakly
+    tied that the two runs differ more by iSAM2's relinearisation schedule than by the
+    rebuild (docs/graph.md, "Wingmen that share their corrections")."""
     ds = realistic_ds
     wing = run_wingmen(ds, EkfConfig(gnss_error_states=True))
     r = ds.uwb_range_m.copy()
     r[0, (ds.t_uwb_s > 21) & (ds.t_uwb_s <= 25)] = np.nan
-    cfg = GraphConfig(solver=solver, fixed_lag_s=5.0, window_s=10.0, gnss_error_states=True)
+    cfg = GraphConfig(solver=solver, fixed_lag_s=5.0, window_s=10.0, gnss_error_states=True,
+                      wingman_information="full")
     ref = run_graph(ds, cfg, "host", wingmen=wing, ranges=r).causal[0]
     out = run_graph(ds, cfg, "host", wingmen=wing, ranges=r,
                     wrap_backend=lambda backend: _FailOnce(backend, 30))
