@@ -95,12 +95,24 @@ class DetectCompensateHandling(NlosHandling):
 
 
 class RwghHandling(DetectCompensateHandling):
+    """The EKF gets RWGH's corrected distances; a graph gets RWGH's identification: the raw
+    ranges of the links RWGH neither flags nor drops (a rejected epoch drops them all).
+
+    The corrected distances are one position fix per epoch expressed as a distance to every
+    wingman, so their errors are common to the links and to neighbouring epochs; a graph takes
+    each range factor as an independent measurement and estimates the host itself."""
+
     name = "rwgh"
     description = "classic RWGH corrected distances (thesis sec. 6.2)"
     improved = False
 
     def make_processor(self, ds, cfg, sigma_uwb_m):
         return Rwgh(ds, self.improved, cfg, sigma_uwb_m)
+
+    def graph_ranges(self, ds, record_of):
+        rec = record_of(self.name)
+        keep = np.isfinite(rec.ranges_used) & ~rec.flags
+        return np.where(keep, ds.uwb_range_m, np.nan), None
 
 
 class ImprovedRwghHandling(RwghHandling):
