@@ -103,7 +103,8 @@ class RwghHandling(DetectCompensateHandling):
     each range factor as an independent measurement and estimates the host itself."""
 
     name = "rwgh"
-    description = "classic RWGH corrected distances (thesis sec. 6.2)"
+    description = ("classic RWGH (thesis sec. 6.2): its corrected distances for the EKF, its"
+                   " flags on the raw ranges for a graph")
     improved = False
 
     def make_processor(self, ds, cfg, sigma_uwb_m):
@@ -117,7 +118,8 @@ class RwghHandling(DetectCompensateHandling):
 
 class ImprovedRwghHandling(RwghHandling):
     name = "irwgh"
-    description = "improved minimum-residual RWGH corrected distances (thesis sec. 6.3)"
+    description = ("improved minimum-residual RWGH (thesis sec. 6.3): its corrected distances for"
+                   " the EKF, its flags on the raw ranges for a graph")
     improved = True
 
 
