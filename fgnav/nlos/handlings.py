@@ -96,11 +96,8 @@ class DetectCompensateHandling(NlosHandling):
 
 class RwghHandling(DetectCompensateHandling):
     """The EKF gets RWGH's corrected distances; a graph gets RWGH's identification: the raw
-    ranges of the links RWGH neither flags nor drops (a rejected epoch drops them all).
-
-    The corrected distances are one position fix per epoch expressed as a distance to every
-    wingman, so their errors are common to the links and to neighbouring epochs; a graph takes
-    each range factor as an independent measurement and estimates the host itself."""
+    ranges of the links RWGH neither flags nor drops (a rejected epoch drops them all), no
+    extra variance (why: docs/pipelines.md, "NLOS handlings")."""
 
     name = "rwgh"
     description = ("classic RWGH (thesis sec. 6.2): its corrected distances for the EKF, its"
