@@ -305,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
         " Exit status 1 when some task failed, 2 on a bad grid file.",
     )
     pw.add_argument("grid", type=Path,
-                    help="grid file (TOML), or a shipped grid name (sweep_quick, sweep_thesis)")
+                    help="grid file (TOML), or a shipped grid name (fgnav/scenarios/sweep_*.toml)")
     where = pw.add_mutually_exclusive_group()
     where.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                        help="worker processes of the local Dask cluster (default: CPU count)")
