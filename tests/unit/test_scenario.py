@@ -165,8 +165,7 @@ def test_readme_lists_every_scenario_key():
                 assert f"`{g.name}`" in rows[f.name], f"{f.name}.{g.name} missing in README"
 
 
-@pytest.mark.parametrize("name", ["sweep_quick", "sweep_thesis", "sweep_thesis_realistic",
-                                  "sweep_thesis_graph_realistic"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in SCENARIO_DIR.glob("sweep_*.toml")))
 def test_shipped_sweep_grids_load(name):
     from fgnav.sweep.grid import expand_tasks, load_grid
 
