@@ -1,10 +1,12 @@
 """Cholesky against QR in the graph's iSAM2 (``graph.factorization``) on the same flight.
 
-Runs one graph pipeline twice on one simulated dataset, once per factorisation, each in its
-own process (started together, so both share the machine alike: use two free cores). Prints
-per factorisation the pipeline's wall time, the time per iSAM2 update (mean, p95), the
-failures recovered, the host's causal 3D RMSE and position NEES, and the process' peak
-resident memory; then the ratios QR / Cholesky, measured in this one run.
+Runs one graph pipeline twice on the same simulated flight (scenario and seed), once per
+factorisation, each in its own process that simulates the flight itself; the two start
+together, so both share the machine alike (use two free cores). Prints per factorisation the
+pipeline's wall time, the time per iSAM2 update (mean, p95), the failures recovered, the
+host's causal 3D RMSE and position NEES, and the process' peak resident memory in GiB (the
+whole process: dataset and wingmen filters included); then the ratios QR / Cholesky,
+measured in this one run.
 
 The default is the configuration whose hours hit indeterminate systems: realistic GNSS
 errors, pseudorange-error states on in the EKFs and in the graph.
@@ -19,6 +21,7 @@ import argparse
 import resource
 from concurrent.futures import ProcessPoolExecutor
 
+from fgnav.errors import FgnavError
 from fgnav.metrics import position_metrics
 from fgnav.pipelines import RunContext, get
 from fgnav.scenario import load_scenario
@@ -42,7 +45,7 @@ def _run(scenario: str, overrides: list[str], seed: int, duration: float | None,
     return {"wall_s": r.runtime_s, "update_ms_mean": g["update_ms_mean"],
             "update_ms_p95": g["update_ms_p95"], "failures": len(r.extras["failures"]),
             "rmse_3d_m": m.rmse_3d_m, "nees": m.nees_pos_mean,
-            "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+            "peak_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}  # KiB on Linux
 
 
 def main() -> None:
@@ -61,17 +64,20 @@ def main() -> None:
     with ProcessPoolExecutor(max_workers=2, max_tasks_per_child=1) as pool:
         futs = [pool.submit(_run, args.scenario, overrides, args.seed, args.duration,
                             args.pipeline, f) for f in names]
-        res = dict(zip(names, (f.result() for f in futs), strict=True))
+        try:
+            res = dict(zip(names, (f.result() for f in futs), strict=True))
+        except (FgnavError, ValueError) as exc:
+            raise SystemExit(f"bench_factorization: {exc}") from None
     print(f"{args.pipeline} on {args.scenario} seed {args.seed}, {' '.join(overrides)}")
     for f, r in res.items():
         print(f"{f:8s} wall {r['wall_s']:7.1f} s  update mean {r['update_ms_mean']:7.2f} ms"
               f"  p95 {r['update_ms_p95']:7.2f} ms  failures {r['failures']}"
               f"  3D RMSE {r['rmse_3d_m']:.3f} m  NEES {r['nees']:.2f}"
-              f"  peak {r['peak_gb']:.1f} GB")
+              f"  peak {r['peak_gib']:.1f} GiB")
     c, q = res["CHOLESKY"], res["QR"]
     print(f"QR / Cholesky: wall {q['wall_s'] / c['wall_s']:.2f}  update mean"
           f" {q['update_ms_mean'] / c['update_ms_mean']:.2f}  peak memory"
-          f" {q['peak_gb'] / c['peak_gb']:.2f}")
+          f" {q['peak_gib'] / c['peak_gib']:.2f}")
 
 
 if __name__ == "__main__":
