@@ -40,6 +40,8 @@ def _run(scenario: str, overrides: list[str], seed: int, duration: float | None,
     _ = ctx.wingmen  # the wingmen's filters are not part of the timed pipeline
     rows = [r for r in get(pipeline).run(ctx) if r.mode == "causal"]
     r = rows[0]
+    if "graph" not in r.extras:
+        raise ValueError(f"{pipeline!r} is not a graph pipeline (isam2:..., sliding:..., ...)")
     m = position_metrics(r.host, ds)
     g = r.extras["graph"]
     return {"wall_s": r.runtime_s, "update_ms_mean": g["update_ms_mean"],

@@ -13,8 +13,23 @@ from __future__ import annotations
 __all__ = ["FgnavError", "ConfigError", "DataError", "SolverError"]
 
 
+def _rebuild(cls: type, args: tuple, state: dict) -> FgnavError:
+    """An error of class ``cls`` with ``args`` and attributes ``state``, without its __init__."""
+    err = cls.__new__(cls, *args)
+    err.args = args
+    err.__dict__.update(state)
+    return err
+
+
 class FgnavError(Exception):
-    """Base of every error fgnav raises on purpose (a message meant for the user)."""
+    """Base of every error fgnav raises on purpose (a message meant for the user).
+
+    Every subclass pickles (to cross process boundaries: process pools, Dask workers) whatever
+    its ``__init__`` takes: it is rebuilt from its ``args`` and attributes.
+    """
+
+    def __reduce__(self):
+        return _rebuild, (type(self), self.args, dict(self.__dict__))
 
 
 class ConfigError(FgnavError, ValueError):
