@@ -23,7 +23,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 from fgnav.errors import FgnavError
 from fgnav.metrics import position_metrics
-from fgnav.pipelines import RunContext, get
+from fgnav.pipelines import GRAPH_ESTIMATORS, RunContext, get
 from fgnav.scenario import load_scenario
 from fgnav.sim import simulate
 
@@ -40,8 +40,6 @@ def _run(scenario: str, overrides: list[str], seed: int, duration: float | None,
     _ = ctx.wingmen  # the wingmen's filters are not part of the timed pipeline
     rows = [r for r in get(pipeline).run(ctx) if r.mode == "causal"]
     r = rows[0]
-    if "graph" not in r.extras:
-        raise ValueError(f"{pipeline!r} is not a graph pipeline (isam2:..., sliding:..., ...)")
     m = position_metrics(r.host, ds)
     g = r.extras["graph"]
     return {"wall_s": r.runtime_s, "update_ms_mean": g["update_ms_mean"],
@@ -62,6 +60,13 @@ def main() -> None:
                     " with error states on in both estimators)")
     args = ap.parse_args()
     overrides = REALISTIC if args.overrides is None else args.overrides
+    try:
+        spec = get(args.pipeline)
+    except FgnavError as exc:
+        raise SystemExit(f"bench_factorization: {exc}") from None
+    if spec.estimator not in GRAPH_ESTIMATORS:
+        raise SystemExit(f"bench_factorization: {args.pipeline!r} is not a graph pipeline"
+                         f" (estimators: {', '.join(GRAPH_ESTIMATORS)})")
     names = ("CHOLESKY", "QR")
     with ProcessPoolExecutor(max_workers=2, max_tasks_per_child=1) as pool:
         futs = [pool.submit(_run, args.scenario, overrides, args.seed, args.duration,

@@ -6,14 +6,12 @@ The round trips run in a fresh interpreter that has not imported Dask: importing
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
 import subprocess
 import sys
 
-import fgnav.apps.gnss
-import fgnav.graph.loose
-import fgnav.graph.recovery
-import fgnav.sweep.cluster
-import fgnav.sweep.grid
+import fgnav
 from fgnav.errors import FgnavError
 
 # (module, expression building one error of each class fgnav defines)
@@ -51,11 +49,11 @@ def _subclasses(cls):
 
 
 def test_every_error_class_has_an_example():
-    """A new error class joins EXAMPLES (so its pickling is checked)."""
+    """A new error class anywhere in fgnav joins EXAMPLES (so its pickling is checked)."""
+    for mod in pkgutil.walk_packages(fgnav.__path__, "fgnav."):
+        importlib.import_module(mod.name)
     mine = {c.__name__ for c in _subclasses(FgnavError) if c.__module__.startswith("fgnav")}
     assert mine <= {expr.split("(")[0] for _, expr in EXAMPLES}
-    assert fgnav.apps.gnss and fgnav.graph.loose and fgnav.graph.recovery  # imported for the walk
-    assert fgnav.sweep.cluster and fgnav.sweep.grid
 
 
 def test_errors_pickle_with_message_and_attributes():
